@@ -1,0 +1,1 @@
+"""ctmvs_jax: CT-MVSNet in JAX/Flax."""

@@ -1,0 +1,152 @@
+"""Cost volume construction with per-view adaptive weights, and dual-feature guided aggregation.
+
+Volumes are NDHWC: ``[B, D, H, W, C]``.
+
+- :class:`SourceViewCost` / :func:`build_cost_volume`: for each source view, warp, squared
+  difference to the reference, a per-view weight ``w`` from the official ``AggWeightNetVolume``
+  (1x1x1 Conv3d C->1 + BN + ReLU, then 1->1 + BN + ReLU), accumulate ``(w + 1) * sq_diff`` and
+  divide by ``N - 1``. Views are folded with ``nn.scan`` so memory does not grow with ``N``. (The
+  paper writes a plain mean of ``V_i - V_0``; the official code, followed here, is this weighted
+  variance.)
+- :class:`DFGA`: ``Conv1x1[Conv3x3(up(C_coarse)), Conv3x3(C_fine), C_fine]`` with ``C x D``
+  flattened into 2D channels; every channel count follows from the config.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from ctmvs_jax.geometry import warp_features
+from ctmvs_jax.layers import ConvBnReLU, DeconvBnReLU
+
+
+class SourceViewCost(nn.Module):
+    """One fold step: add source view ``i``'s weighted squared difference to the accumulator.
+
+    ``__call__(accum [B, D, H, W, C], src_features [B, H, W, C], src_proj [B, 4, 4],
+    ref_features [B, H, W, C], ref_proj [B, 4, 4], hypotheses [B, D, H, W])
+    -> (accum + (w + 1) * (ref - warped)^2, None)``. Submodules ``w_net_0``, ``w_net_1``.
+    """
+
+    train: bool = False
+    bn_decay: float = 0.9
+    bn_eps: float = 1e-5
+    axis_name: str | None = None
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, accum, src_features, src_proj, ref_features, ref_proj, hypotheses):
+        warped = warp_features(src_features, src_proj, ref_proj, hypotheses)
+        sq_diff = jnp.square(ref_features[:, None] - warped)
+        block = lambda name: ConvBnReLU(1, 1, 1, 0, ndim=3, bn_decay=self.bn_decay,
+                                        bn_eps=self.bn_eps, axis_name=self.axis_name,
+                                        dtype=self.dtype, name=name)
+        weight = block("w_net_1")(block("w_net_0")(sq_diff, self.train), self.train)
+        return accum + (weight + 1) * sq_diff, None
+
+
+def build_cost_volume(module_name: str, ref_features, src_features, ref_proj, src_proj,
+                      hypotheses, *, train, initializing, bn_decay, bn_eps, axis_name, dtype):
+    """Fold :class:`SourceViewCost` over the source views (call inside a compact module, passing
+    its ``is_initializing()``).
+
+    Args:
+      ref_features: ``[B, H, W, C]``; src_features: ``[B, N-1, H, W, C]``.
+      ref_proj: ``[B, 4, 4]``; src_proj: ``[B, N-1, 4, 4]`` composed projections.
+      hypotheses: ``[B, D, H, W]``.
+    Returns:
+      ``[B, D, H, W, C]`` cost volume.
+    """
+    batch, num_src = src_features.shape[:2]
+    accum = jnp.zeros(hypotheses.shape + (ref_features.shape[-1],), dtype)
+    if initializing:
+        # Variables must exist before nn.scan can carry them: create them with one plain step
+        # (same names and shapes; the values of an init pass do not matter).
+        step = SourceViewCost(train, bn_decay, bn_eps, axis_name, dtype, name=module_name)
+        accum, _ = step(accum, src_features[:, 0], src_proj[:, 0], ref_features, ref_proj,
+                        hypotheses)
+        return accum
+    # Training updates the BatchNorm statistics once per source view (carried); inference reads them.
+    scanned = nn.scan(SourceViewCost,
+                      variable_broadcast="params" if train else ["params", "batch_stats"],
+                      variable_carry="batch_stats" if train else (),
+                      split_rngs={"params": False},
+                      in_axes=(0, 0, nn.broadcast, nn.broadcast, nn.broadcast))
+    step = scanned(train, bn_decay, bn_eps, axis_name, dtype, name=module_name)
+    accum, _ = step(accum, jnp.moveaxis(src_features, 1, 0), jnp.moveaxis(src_proj, 1, 0),
+                    ref_features, ref_proj, hypotheses)
+    return accum / num_src
+
+
+def _volume_to_channels(volume: jax.Array) -> jax.Array:
+    """``[B, D, H, W, C] -> [B, H, W, C*D]`` with channel ``c * D + d`` (PyTorch's view)."""
+    batch, depth, height, width, channels = volume.shape
+    return volume.transpose(0, 2, 3, 4, 1).reshape(batch, height, width, channels * depth)
+
+
+class DFGA(nn.Module):
+    """Dual-feature guided aggregation for stage ``s`` (2 or 3, i.e. ``level`` 1 or 2).
+
+    ``__call__(coarse_cost [B, D', h, w, C'], fine_cost [B, D, 2h, 2w, C], level, train)
+    -> [B, D, 2h, 2w, C + 2]``.
+
+    Official names: ``upsample{level}`` (Deconv2d k4 s2 p1, ``C'D' -> CD``), ``conv0_{level-1}_0``
+    (3x3, ``CD -> D``) and ``_1`` (1x1, ``D -> D``), shared by the upsampled coarse cost and the
+    fine cost (two BatchNorm calls), and ``output{level}`` (1x1 with bias, ``(C+2)D``).
+    """
+
+    bn_decay: float = 0.9
+    bn_eps: float = 1e-5
+    axis_name: str | None = None
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, coarse_cost, fine_cost, level: int, train: bool):
+        batch, depth, height, width, channels = fine_cost.shape
+        bn = dict(bn_decay=self.bn_decay, bn_eps=self.bn_eps, axis_name=self.axis_name,
+                  dtype=self.dtype)
+        coarse = _volume_to_channels(coarse_cost)
+        fine = _volume_to_channels(fine_cost)
+        upsampled = DeconvBnReLU(channels * depth, 4, 2, 1, 0, ndim=2, name=f"upsample{level}",
+                                 **bn)(coarse, train)
+        upsampled = upsampled[:, :height, :width]
+        both = jnp.concatenate([upsampled, fine], axis=0)  # coarse-to-fine call, then fine-to-fine
+        both = ConvBnReLU(depth, 3, ndim=2, name=f"conv0_{level - 1}_0", **bn)(both, train, groups=2)
+        both = ConvBnReLU(depth, 1, ndim=2, name=f"conv0_{level - 1}_1", **bn)(both, train, groups=2)
+        coarse_to_fine, fine_to_fine = both[:batch], both[batch:]
+        stacked = jnp.concatenate([
+            coarse_to_fine[..., None, :], fine_to_fine[..., None, :],
+            fine_cost.transpose(0, 2, 3, 4, 1)], axis=-2)  # [B, H, W, C + 2, D]
+        flat = stacked.reshape(batch, height, width, (channels + 2) * depth)
+        out = nn.Conv((channels + 2) * depth, (1, 1), dtype=self.dtype, name=f"output{level}")(flat)
+        return out.reshape(batch, height, width, channels + 2, depth).transpose(0, 4, 1, 2, 3)
+
+
+class DepthNet(nn.Module):
+    """Per-stage cost volume (``weight_net_{s}``) and, for stages 2/3, DFGA (``dfga``).
+
+    Called once per stage (the same instance, so the official ``DepthNet.*`` names hold):
+    ``__call__(stage, features [B, N, H, W, C], proj [B, N, 4, 4], hypotheses [B, D, H, W],
+    prev_raw_cost [B, D', H/2, W/2, C'] | None, train) -> (raw_cost [B, D, H, W, C],
+    regulariser_input [B, D, H, W, C or C + 2])``.
+    """
+
+    bn_decay: float = 0.9
+    bn_eps: float = 1e-5
+    axis_name: str | None = None
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, stage: int, features, proj, hypotheses, prev_raw_cost, train: bool):
+        bn = dict(bn_decay=self.bn_decay, bn_eps=self.bn_eps, axis_name=self.axis_name,
+                  dtype=self.dtype)
+        raw_cost = build_cost_volume(f"weight_net_{stage}", features[:, 0], features[:, 1:],
+                                     proj[:, 0], proj[:, 1:], hypotheses, train=train,
+                                     initializing=self.is_initializing(), **bn)
+        if stage == 0:
+            return raw_cost, raw_cost
+        return raw_cost, DFGA(name="dfga", **bn)(prev_raw_cost, raw_cost, stage, train)
