@@ -1,1 +1,34 @@
-"""ctmvs_jax: CT-MVSNet in JAX/Flax."""
+"""ctmvs_jax: CT-MVSNet (cross-scale transformer multi-view stereo) in JAX/Flax.
+
+Building blocks (pure functions and Flax linen modules, channels-last internally):
+
+- :mod:`ctmvs_jax.geometry`: ``warp_features`` (jit-compiled homography warp), projections,
+  bilinear sampling, the cascade's depth hypotheses.
+- :mod:`ctmvs_jax.layers`: PyTorch-exact BatchNorm, Conv/Deconv + BN + ReLU.
+- :mod:`ctmvs_jax.deform_conv`: modulated deformable convolution (DCNv2).
+- :mod:`ctmvs_jax.feature_net`: the FPN with deformable heads.
+- :mod:`ctmvs_jax.attention`: linear attention, encoder layers, AMT.
+- :mod:`ctmvs_jax.cost_volume`: adaptive-weight cost volume and DFGA.
+- :mod:`ctmvs_jax.unet3d`: the 3D U-Net cost regulariser.
+- :mod:`ctmvs_jax.model`: the ``CTMVSNet`` cascade.
+- :mod:`ctmvs_jax.convert`: official PyTorch weights in and out.
+"""
+
+from ctmvs_jax.attention import AMT, AMTStage, EncoderLayer, LinearAttention, linear_attention
+from ctmvs_jax.config import Config, CTMVSNetConfig, DataConfig, TrainConfig, get_preset
+from ctmvs_jax.cost_volume import DFGA, DepthNet
+from ctmvs_jax.deform_conv import DeformConv2d, deform_conv2d
+from ctmvs_jax.feature_net import FeatureNet
+from ctmvs_jax.geometry import compose_projection, warp_features
+from ctmvs_jax.layers import BatchNorm
+from ctmvs_jax.model import CTMVSNet, depth_from_probability
+from ctmvs_jax.unet3d import CostRegNet
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "AMT", "AMTStage", "BatchNorm", "Config", "CTMVSNet", "CTMVSNetConfig", "CostRegNet", "DFGA",
+    "DataConfig", "DeformConv2d", "DepthNet", "EncoderLayer", "FeatureNet", "LinearAttention",
+    "TrainConfig", "compose_projection", "deform_conv2d", "depth_from_probability", "get_preset",
+    "linear_attention", "warp_features",
+]

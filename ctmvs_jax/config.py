@@ -66,6 +66,11 @@ class CTMVSNetConfig:
                 raise ValueError(
                     f"CTMVSNetConfig.{name}: expected {n} entries (one per stage), got "
                     f"{getattr(self, name)!r}")
+        for stage, depth in enumerate(self.ndepths):
+            if depth % 8:
+                raise ValueError(
+                    f"CTMVSNetConfig.ndepths[{stage}]={depth}: the 3D U-Net halves the depth axis "
+                    f"three times, so every stage needs a multiple of 8 hypotheses")
         for stage, layers in enumerate(self.amt_layers):
             if not layers or layers[0] != "self" or any(k not in ("self", "cross") for k in layers):
                 raise ValueError(
@@ -104,6 +109,8 @@ class DataConfig:
       height / width: training crop size (multiples of 32).
       max_h / max_w: evaluation resize bound (sides made multiples of 32).
       light_idx: DTU evaluation lighting (-1 = all 7 for training, 3 = the test default).
+      train_light_idx: lighting conditions of the DTU training loader: -1 = all 7 (official),
+        k = only condition k.
       tnt_split: "intermediate" or "advanced"; tnt_cams: "cams" or "cams_1".
     """
 
@@ -120,6 +127,7 @@ class DataConfig:
     max_h: int = 864
     max_w: int = 1152
     light_idx: int = 3
+    train_light_idx: int = -1
     tnt_split: str = "intermediate"
     tnt_cams: str = "cams"
     num_workers: int = 4

@@ -66,6 +66,9 @@ class CTMVSNet(nn.Module):
       ``prob_volume [B, D_s, H_s, W_s]``, ``depth_values [B, D_s, H_s, W_s]`` (the hypotheses),
       ``feature_ori`` / ``feature_amt`` (reference-view features before / after AMT,
       ``[B, H_s, W_s, C_s]``).
+
+    With ``mutable=["intermediates"]`` the features of every view are also returned
+    (``intermediates/features_ori`` and ``features_amt``: per stage ``[B, N, H_s, W_s, C_s]``).
     """
 
     config: CTMVSNetConfig = CTMVSNetConfig()
@@ -102,9 +105,11 @@ class CTMVSNet(nn.Module):
         view_major = jnp.swapaxes(images, 0, 1).reshape(views * batch, height, width, 3)
         pyramid = FeatureNet(cfg.feature_base_channels, name="feature", **bn)(view_major, train, views)
         pyramid = [jnp.swapaxes(f.reshape(views, batch, *f.shape[1:]), 0, 1) for f in pyramid]
+        self.sow("intermediates", "features_ori", tuple(pyramid))
         enhanced = AMT(cfg.amt_layers, cfg.amt_patch_sizes, cfg.attention_embed_dim,
                        cfg.attention_heads, cfg.amt_ffn_ratio, cfg.layer_norm_eps, dtype,
                        name="AMT")(pyramid)
+        self.sow("intermediates", "features_amt", tuple(enhanced))
 
         depth_values = jnp.asarray(depth_values, jnp.float32)
         interval = base_depth_interval(depth_values)

@@ -1,0 +1,143 @@
+"""Model benchmark: inference forward time and peak memory at three sizes, and one training step.
+
+Prints one JSON object per line (machine-readable), e.g.::
+
+    {"bench": "forward", "views": 3, "height": 128, "width": 160, "median_s": ..., "runs_s": [...],
+     "compile_s": ..., "peak_rss_gb": ..., "device": "cpu", ...}
+
+Each configuration runs in its own subprocess so that peak memory is per configuration (process
+peak RSS on CPU; ``peak_bytes_in_use`` on accelerators). Times are after compilation, median of
+``--repeats`` runs (default 3). Usage::
+
+    python benchmarks/bench_model.py                  # all configurations
+    python benchmarks/bench_model.py --only forward-3-128-160
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+CONFIGS = {
+    "forward-3-128-160": ("forward", 3, 128, 160),
+    "forward-5-256-320": ("forward", 5, 256, 320),
+    "forward-5-512-640": ("forward", 5, 512, 640),
+    "train-3-128-160": ("train", 3, 128, 160),
+}
+
+
+def synthetic_inputs(views, height, width, num_depth=192):
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    images = rng.uniform(size=(1, views, 3, height, width)).astype(np.float32)
+    proj = {}
+    for stage, scale in ((1, 0.25), (2, 0.5), (3, 1.0)):
+        m = np.zeros((1, views, 2, 4, 4), np.float32)
+        for v in range(views):
+            angle = 0.1 * v
+            m[0, v, 0, :3, :3] = [[np.cos(angle), 0, np.sin(angle)], [0, 1, 0],
+                                  [-np.sin(angle), 0, np.cos(angle)]]
+            m[0, v, 0, :3, 3] = [-60.0 * v, 0.0, 0.0]
+            m[0, v, 0, 3, 3] = 1
+            f = 1.2 * width * scale
+            m[0, v, 1, :3, :3] = [[f, 0, width * scale / 2], [0, f, height * scale / 2], [0, 0, 1]]
+            m[0, v, 1, 3, 3] = 1
+        proj[f"stage{stage}"] = m
+    depth_values = np.arange(425.0, 425.0 + 2.65 * num_depth, 2.65, dtype=np.float32)[None, :num_depth]
+    return images, proj, depth_values
+
+
+def peak_memory_gb(device) -> float:
+    stats = device.memory_stats() if hasattr(device, "memory_stats") else None
+    if stats and "peak_bytes_in_use" in stats:
+        return stats["peak_bytes_in_use"] / 1e9
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # KiB -> GB
+
+
+def run_one(name: str, repeats: int, remat: bool) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import optax
+
+    from ctmvs_jax.config import CTMVSNetConfig
+    from ctmvs_jax.losses import cross_entropy_loss
+    from ctmvs_jax.model import CTMVSNet
+
+    kind, views, height, width = CONFIGS[name]
+    model = CTMVSNet(CTMVSNetConfig(remat_cost_regularizer=remat))
+    images, proj, depth_values = synthetic_inputs(views, height, width)
+    variables = jax.jit(model.init)(jax.random.PRNGKey(0), images, proj, depth_values)
+
+    if kind == "forward":
+        step = jax.jit(lambda v, i, p, d: model.apply(v, i, p, d)["depth"])
+        args = (variables, images, proj, depth_values)
+    else:
+        optimizer = optax.chain(optax.add_decayed_weights(1e-4), optax.adam(1e-3))
+        opt_state = optimizer.init(variables["params"])
+        gt = {s: jnp.full((1, height // f, width // f), 650.0) for s, f in ((1, 4), (2, 2), (3, 1))}
+
+        def loss_fn(params, batch_stats):
+            out, state = model.apply({"params": params, "batch_stats": batch_stats}, images, proj,
+                                     depth_values, train=True, mutable=["batch_stats"])
+            loss = sum(2.0 * cross_entropy_loss(out[f"stage{s}"]["prob_volume"], gt[s],
+                                                jnp.ones_like(gt[s]), out[f"stage{s}"]["depth_values"])
+                       for s in (1, 2, 3))
+            return loss, state["batch_stats"]
+
+        @jax.jit
+        def train_step(params, batch_stats, opt_state):
+            (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch_stats)
+            updates, opt_state = optimizer.update(grads, opt_state, params)
+            return optax.apply_updates(params, updates), batch_stats, opt_state, loss
+
+        step = train_step
+        args = (variables["params"], variables["batch_stats"], opt_state)
+
+    start = time.perf_counter()
+    jax.block_until_ready(step(*args))
+    compile_s = time.perf_counter() - start
+    runs = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(step(*args))
+        runs.append(time.perf_counter() - start)
+    device = jax.devices()[0]
+    return {"bench": kind, "config": name, "views": views, "height": height, "width": width,
+            "remat": remat, "median_s": float(np.median(runs)), "runs_s": runs,
+            "compile_s": compile_s, "peak_memory_gb": peak_memory_gb(device),
+            "memory_kind": "peak_bytes_in_use" if device.platform != "cpu" else "process_peak_rss",
+            "device": device.platform, "device_kind": device.device_kind,
+            "jax": jax.__version__}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--only", choices=sorted(CONFIGS), action="append")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--remat", action="store_true", help="rematerialise the 3D U-Nets")
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker:
+        print(json.dumps(run_one(args.only[0], args.repeats, args.remat)), flush=True)
+        return
+    for name in args.only or list(CONFIGS):
+        cmd = [sys.executable, __file__, "--worker", "--only", name, "--repeats", str(args.repeats)]
+        if args.remat:
+            cmd.append("--remat")
+        result = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ))
+        line = result.stdout.strip().splitlines()[-1] if result.stdout.strip() else ""
+        if result.returncode != 0 or not line.startswith("{"):
+            print(json.dumps({"config": name, "error": result.stderr.strip()[-2000:]}), flush=True)
+        else:
+            print(line, flush=True)
+
+
+if __name__ == "__main__":
+    main()

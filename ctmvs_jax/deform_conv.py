@@ -1,0 +1,348 @@
+"""Modulated deformable convolution (DCNv2), as ``torchvision.ops.deform_conv2d``, in NHWC.
+
+Only the configuration the CT-MVSNet / TransMVSNet FPN heads use is supported: a 3x3 kernel,
+stride 1, padding 1, dilation 1, one offset group, with a modulation mask and a bias.
+
+Semantics (identical to torchvision). Tap ``k = ky * 3 + kx`` of output pixel ``(y, x)`` samples
+the input bilinearly at ``(y - 1 + ky + dy_k, x - 1 + kx + dx_k)``; each of the 4 bilinear
+corners that lies outside the image contributes 0. The sample is multiplied by the mask value
+``m_k`` and by ``kernel[ky, kx]``, and everything is summed over taps and input channels::
+
+    out[b, y, x, o] = bias[o] + sum_{k, c} m_k * bilinear(inputs[b, :, :, c], y_k, x_k)
+                                             * kernel[ky, kx, c, o]
+
+Gradients also follow torchvision: a corner that lies outside contributes nothing to the
+value and nothing to the offset gradient, including at integer sample positions (e.g. the
+offset gradient at sample row ``-1`` exactly uses the row-0 corner).
+
+Layouts: inputs ``[B, H, W, C_in]``; offsets ``[B, H, W, 18]`` with channel ``2k`` = ``dy_k``
+and ``2k + 1`` = ``dx_k`` (torchvision's order); mask ``[B, H, W, 9]`` (already in [0, 1]);
+kernel ``[3, 3, C_in, C_out]`` (Flax layout, torch weight transposed ``(2, 3, 1, 0)``);
+bias ``[C_out]``.
+
+How the fast version works (and why), see ``benchmarks/bench_dcn.py`` for the numbers:
+
+* **Project, then sample.** Bilinear sampling and the mask are linear, so
+  ``sum_k m_k bilinear(x)(p_k) @ W_k == sum_k m_k bilinear(x @ W_k)(p_k)``. We first compute the
+  table ``P[pixel, k, :] = inputs[pixel] @ kernel[k]`` (one matmul, ``[B*H*W*9, C_out]``) and
+  then gather ``C_out``-wide rows instead of ``C_in``-wide ones (4x fewer bytes for the
+  32 -> 8 head) and need no matmul after the sampling.
+* **One fused pass.** On XLA:CPU every materialised intermediate is expensive (fresh pages),
+  and a gather is only fused into elementwise consumers, not into reductions or dots. So the
+  forward pass writes the 36 (tap, corner) gathers as one elementwise sum, which XLA fuses into
+  a single loop that reads the table and writes only the ``[B, H, W, C_out]`` output. A single
+  batched gather ``[B, H, W, 9, 4, C]`` followed by a reduction is 3-6x slower.
+* **Custom VJP.** Autodiff of 36 gathers gives 36 full-size scatters (very slow); the batched
+  form materialises ``[B, H, W, 9, 4, C]`` twice. The hand-written backward loops (``lax.scan``)
+  over the 36 (tap, corner) terms: each step computes the corner dot products for the offset /
+  mask gradients and scatter-adds its ``[B, H, W, C_out]`` update into the table gradient in
+  place, so no large temporary is ever alive.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+KERNEL_SIZE = 3
+NUM_TAPS = KERNEL_SIZE * KERNEL_SIZE
+PADDING = 1  # "same" padding of the 3x3 kernel (stride 1, dilation 1)
+OFFSET_CHANNELS = 2 * NUM_TAPS  # (dy, dx) per tap
+OFFSET_MASK_CHANNELS = 3 * NUM_TAPS  # conv_offset_mask output: 18 offsets + 9 mask logits
+CORNERS = ((0, 0), (0, 1), (1, 0), (1, 1))  # (row step, column step) from the top-left corner
+_F32 = jnp.float32
+
+
+# ----------------------------------------------------------------------------- shared helpers
+
+
+def _check_shapes(inputs, offsets, mask, kernel):
+    batch, height, width, in_channels = inputs.shape
+    if offsets.shape != (batch, height, width, OFFSET_CHANNELS):
+        raise ValueError(f"offsets must be [B, H, W, {OFFSET_CHANNELS}], got {offsets.shape}")
+    if mask.shape != (batch, height, width, NUM_TAPS):
+        raise ValueError(f"mask must be [B, H, W, {NUM_TAPS}], got {mask.shape}")
+    if kernel.shape[:3] != (KERNEL_SIZE, KERNEL_SIZE, in_channels):
+        raise ValueError(f"kernel must be [3, 3, {in_channels}, C_out], got {kernel.shape}")
+    if batch * height * width * NUM_TAPS >= 2**31:
+        raise ValueError("B*H*W*9 must fit in int32 row indices")
+
+
+def tap_sample_coordinates(offsets: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Absolute float32 sampling coordinates of the 9 taps.
+
+    Args:
+      offsets: ``[B, H, W, 18]``, channel ``2k`` = dy and ``2k + 1`` = dx of tap ``k``.
+
+    Returns:
+      ``(sample_y, sample_x)``, each ``[B, H, W, 9]``: ``y - 1 + ky + dy_k`` and
+      ``x - 1 + kx + dx_k``.
+    """
+    batch, height, width, _ = offsets.shape
+    offsets = offsets.astype(_F32).reshape(batch, height, width, NUM_TAPS, 2)
+    tap_row, tap_col = jnp.divmod(jnp.arange(NUM_TAPS), KERNEL_SIZE)
+    base_y = (jnp.arange(height)[:, None, None] - PADDING + tap_row).astype(_F32)  # [H, 1, 9]
+    base_x = (jnp.arange(width)[None, :, None] - PADDING + tap_col).astype(_F32)  # [1, W, 9]
+    return base_y + offsets[..., 0], base_x + offsets[..., 1]
+
+
+# ----------------------------------------------------------------------------- reference
+
+
+def deform_conv2d_reference(
+    inputs: jax.Array,
+    offsets: jax.Array,
+    mask: jax.Array,
+    kernel: jax.Array,
+    bias: jax.Array | None = None,
+) -> jax.Array:
+    """Plain, obviously-correct DCNv2 (slow; for tests). Same contract as :func:`deform_conv2d`.
+
+    For every tap it gathers the 4 bilinear corners with explicit validity masks, forms the
+    masked bilinear sample ``[B, H, W, C_in]``, and contracts all taps with the kernel at the end.
+    """
+    _check_shapes(inputs, offsets, mask, kernel)
+    batch, height, width, _ = inputs.shape
+    sample_y, sample_x = tap_sample_coordinates(offsets)
+    batch_index = jnp.arange(batch)[:, None, None]
+    columns = []
+    for tap in range(NUM_TAPS):
+        y, x = sample_y[..., tap], sample_x[..., tap]
+        y_low, x_low = jnp.floor(y), jnp.floor(x)
+        frac_y, frac_x = y - y_low, x - x_low
+        sample = 0.0
+        for row_step, col_step in CORNERS:
+            corner_y, corner_x = y_low + row_step, x_low + col_step
+            weight_y = frac_y if row_step else 1.0 - frac_y
+            weight_x = frac_x if col_step else 1.0 - frac_x
+            inside = (corner_y >= 0) & (corner_y <= height - 1) & (corner_x >= 0) & (corner_x <= width - 1)
+            row = jnp.clip(corner_y, 0, height - 1).astype(jnp.int32)
+            col = jnp.clip(corner_x, 0, width - 1).astype(jnp.int32)
+            value = inputs[batch_index, row, col].astype(_F32)  # [B, H, W, C_in]
+            sample = sample + jnp.where(inside, weight_y * weight_x, 0.0)[..., None] * value
+        columns.append(sample * mask[..., tap, None].astype(_F32))
+    columns = jnp.stack(columns, axis=3)  # [B, H, W, 9, C_in]
+    taps_kernel = kernel.reshape(NUM_TAPS, *kernel.shape[2:]).astype(_F32)  # [9, C_in, C_out]
+    out = jnp.einsum("bhwkc,kco->bhwo", columns, taps_kernel, precision=lax.Precision.HIGHEST)
+    if bias is not None:
+        out = out + bias.astype(_F32)
+    return out.astype(inputs.dtype)
+
+
+# ----------------------------------------------------------------------------- fast version
+
+
+def _tap_corners(sample_y, sample_x, tap):
+    """The 4 bilinear corners of one tap, as rows of the projected table.
+
+    Args:
+      sample_y, sample_x: ``[9, B, H, W]`` float32 sampling coordinates (tap-major).
+      tap: int32 scalar (may be traced), the tap ``k``.
+
+    Returns:
+      ``(corners, frac_y, frac_x)``: ``corners`` lists, in :data:`CORNERS` order, tuples
+      ``(rows, inside, weight)`` of ``[B, H, W]`` arrays: the int32 table row
+      ``pixel * 9 + tap`` (clamped into the image), whether the corner lies in the image, and its
+      bilinear weight (ignoring ``inside``); ``frac_*`` = coordinate - floor(coordinate).
+    """
+    _, batch, height, width = sample_y.shape
+    y, x = sample_y[tap], sample_x[tap]
+    y_low, x_low = jnp.floor(y), jnp.floor(x)
+    frac_y, frac_x = y - y_low, x - x_low
+    pixel_base = (jnp.arange(batch, dtype=jnp.int32) * (height * width))[:, None, None]
+    corners = []
+    for row_step, col_step in CORNERS:
+        corner_y, corner_x = y_low + row_step, x_low + col_step
+        pixel_row = jnp.clip(corner_y, 0, height - 1).astype(jnp.int32)
+        pixel_col = jnp.clip(corner_x, 0, width - 1).astype(jnp.int32)
+        rows = (pixel_base + pixel_row * width + pixel_col) * NUM_TAPS + tap
+        inside = (corner_y >= 0) & (corner_y <= height - 1) & (corner_x >= 0) & (corner_x <= width - 1)
+        weight = (frac_y if row_step else 1.0 - frac_y) * (frac_x if col_step else 1.0 - frac_x)
+        corners.append((rows, inside, weight))
+    return corners, frac_y, frac_x
+
+
+def _gather_rows(table, rows):
+    """``table[rows]`` for a 2-D table ``[R, D]`` and int32 ``rows`` ``[*S]`` -> ``[*S, D]``."""
+    dims = lax.GatherDimensionNumbers(offset_dims=(rows.ndim,), collapsed_slice_dims=(0,),
+                                      start_index_map=(0,))
+    return lax.gather(table, rows[..., None], dims, slice_sizes=(1, table.shape[1]),
+                      mode=lax.GatherScatterMode.CLIP)
+
+
+def _scatter_add_rows(table, rows, updates):
+    """``table.at[rows].add(updates)``; ``rows`` ``[*S]`` int32 in range, updates ``[*S, D]``."""
+    dims = lax.ScatterDimensionNumbers(update_window_dims=(rows.ndim,), inserted_window_dims=(0,),
+                                       scatter_dims_to_operand_dims=(0,))
+    return lax.scatter_add(table, rows[..., None], updates, dims,
+                           mode=lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+
+
+def _dot_last_axis(a, b):
+    """``sum(a * b, -1)`` written as explicit adds, so that a gather in ``a`` stays fused."""
+    return sum(a[..., i] * b[..., i] for i in range(a.shape[-1]))
+
+
+@jax.custom_vjp
+def _sample_projected(table, sample_y, sample_x, mask):
+    """Masked bilinear sampling of the projected table, summed over taps.
+
+    Args:
+      table: ``[B*H*W*9, C_out]``, row ``pixel * 9 + k`` = ``inputs[pixel] @ kernel[k]``.
+      sample_y, sample_x: ``[9, B, H, W]`` float32 coordinates (tap-major).
+      mask: ``[9, B, H, W]`` float32.
+
+    Returns:
+      ``[B, H, W, C_out]`` float32: ``sum_k mask_k * bilinear(table[:, k])(sample_k)``.
+    """
+    _, batch, height, width = sample_y.shape
+
+    def add_tap(out, tap):
+        corners, _, _ = _tap_corners(sample_y, sample_x, tap)
+        for rows, inside, weight in corners:
+            corner_weight = jnp.where(inside, weight * mask[tap], 0.0)
+            out = out + _gather_rows(table, rows).astype(_F32) * corner_weight[..., None]
+        return out, None
+
+    # A loop over taps (not one fused 36-gather sum): the loop carry is always materialised, so
+    # XLA cannot fuse the sum into a consumer reduction (e.g. BatchNorm statistics), which
+    # would materialise every gather separately and be ~6x slower.
+    out = jnp.zeros((batch, height, width, table.shape[1]), _F32)
+    out, _ = lax.scan(add_tap, out, jnp.arange(NUM_TAPS, dtype=jnp.int32))
+    return out
+
+
+def _sample_projected_fwd(table, sample_y, sample_x, mask):
+    return _sample_projected(table, sample_y, sample_x, mask), (table, sample_y, sample_x, mask)
+
+
+def _sample_projected_bwd(residuals, out_grad):
+    """Table gradient by in-place scatter-add; coordinate / mask gradients from corner dots.
+
+    With ``d_c = <table[row_c], out_grad>`` for the 4 corners (0 when outside) and the
+    fractions ``fy, fx``: ``d mask = sum_c w_c d_c``,
+    ``d y = mask * ((1 - fx)(d_10 - d_00) + fx (d_11 - d_01))`` and symmetrically for ``x``.
+    """
+    table, sample_y, sample_x, mask = residuals
+    out_grad = out_grad.astype(_F32)
+
+    def tap_grads(table_grad, tap):
+        corners, _, _ = _tap_corners(sample_y, sample_x, tap)
+        corner_dots = []
+        for rows, inside, weight in corners:
+            corner_dot = _dot_last_axis(_gather_rows(table, rows).astype(_F32), out_grad)
+            corner_dots.append(jnp.where(inside, corner_dot, 0.0))
+            updates = jnp.where(inside, weight * mask[tap], 0.0)[..., None] * out_grad
+            table_grad = _scatter_add_rows(table_grad, rows, updates)
+        return table_grad, jnp.stack(corner_dots)
+
+    table_grad = jnp.zeros(table.shape, _F32)
+    table_grad, corner_dots = lax.scan(tap_grads, table_grad, jnp.arange(NUM_TAPS, dtype=jnp.int32))
+    dot_00, dot_01, dot_10, dot_11 = jnp.moveaxis(corner_dots, 1, 0)  # each [9, B, H, W]
+    frac_y = sample_y - jnp.floor(sample_y)
+    frac_x = sample_x - jnp.floor(sample_x)
+    mask_grad = ((1 - frac_y) * ((1 - frac_x) * dot_00 + frac_x * dot_01)
+                 + frac_y * ((1 - frac_x) * dot_10 + frac_x * dot_11))
+    y_grad = mask * ((1 - frac_x) * (dot_10 - dot_00) + frac_x * (dot_11 - dot_01))
+    x_grad = mask * ((1 - frac_y) * (dot_01 - dot_00) + frac_y * (dot_11 - dot_10))
+    return table_grad.astype(table.dtype), y_grad, x_grad, mask_grad
+
+_sample_projected.defvjp(_sample_projected_fwd, _sample_projected_bwd)
+
+
+def project_taps(inputs: jax.Array, kernel: jax.Array) -> jax.Array:
+    """The per-tap projections ``inputs @ kernel[k]`` as a row table.
+
+    Args:
+      inputs: ``[B, H, W, C_in]``.
+      kernel: ``[3, 3, C_in, C_out]``.
+
+    Returns:
+      ``[B*H*W*9, C_out]`` with row ``pixel * 9 + k`` = ``inputs[pixel] @ kernel[k // 3, k % 3]``.
+    """
+    in_channels, out_channels = kernel.shape[2:]
+    taps_kernel = kernel.reshape(NUM_TAPS, in_channels, out_channels).transpose(1, 0, 2)
+    projected = jnp.dot(inputs.reshape(-1, in_channels),
+                        taps_kernel.reshape(in_channels, NUM_TAPS * out_channels).astype(inputs.dtype))
+    return projected.reshape(-1, out_channels)
+
+
+def _tap_major(per_tap: jax.Array) -> jax.Array:
+    """``[B, H, W, 9]`` -> float32 ``[9, B, H, W]`` (each tap's plane contiguous)."""
+    return jnp.moveaxis(per_tap.astype(_F32), -1, 0)
+
+
+def deform_conv2d(
+    inputs: jax.Array,
+    offsets: jax.Array,
+    mask: jax.Array,
+    kernel: jax.Array,
+    bias: jax.Array | None = None,
+) -> jax.Array:
+    """Modulated deformable 3x3 convolution (stride 1, padding 1), torchvision semantics.
+
+    Pure, jit-able, differentiable w.r.t. all array arguments. Computes in ``inputs.dtype``
+    (e.g. bfloat16: the tap table and its gathers are bfloat16) while the sampling coordinates,
+    the bilinear / mask weights and the accumulation are float32.
+
+    Args:
+      inputs: ``[B, H, W, C_in]``.
+      offsets: ``[B, H, W, 18]``, channel ``2k`` = dy and ``2k + 1`` = dx of tap
+        ``k = ky * 3 + kx``, in pixels.
+      mask: ``[B, H, W, 9]`` modulation (already sigmoided).
+      kernel: ``[3, 3, C_in, C_out]``.
+      bias: optional ``[C_out]``.
+
+    Returns:
+      ``[B, H, W, C_out]`` in ``inputs.dtype``.
+    """
+    _check_shapes(inputs, offsets, mask, kernel)
+    sample_y, sample_x = tap_sample_coordinates(offsets)
+    table = project_taps(inputs, kernel)
+    out = _sample_projected(table, _tap_major(sample_y), _tap_major(sample_x), _tap_major(mask))
+    if bias is not None:
+        out = out + bias.astype(_F32)
+    return out.astype(inputs.dtype)
+
+
+# ----------------------------------------------------------------------------- Flax module
+
+
+class DeformConv2d(nn.Module):
+    """DCNv2 layer: ``conv_offset_mask`` predicts offsets and mask, then :func:`deform_conv2d`.
+
+    Mirrors the official ``DCN`` module (TransMVSNet / CT-MVSNet): the offset conv is a 3x3 conv
+    with 27 outputs, zero-initialised, whose channels 0..17 are the interleaved offsets and
+    18..26 the mask logits (sigmoid). Parameters: ``kernel`` ``[3, 3, C_in, features]``, ``bias``
+    ``[features]`` and ``conv_offset_mask/{kernel, bias}``.
+
+    Attributes:
+      features: output channels.
+      dtype: compute dtype (e.g. ``jnp.bfloat16``); coordinates and masks are float32.
+      param_dtype: parameter dtype.
+    """
+
+    features: int
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        """``x`` ``[B, H, W, C_in]`` -> ``[B, H, W, features]`` in ``dtype``."""
+        in_channels = x.shape[-1]
+        offset_mask = nn.Conv(
+            OFFSET_MASK_CHANNELS, (KERNEL_SIZE, KERNEL_SIZE), padding=((PADDING, PADDING),) * 2,
+            use_bias=True, kernel_init=nn.initializers.zeros, bias_init=nn.initializers.zeros,
+            dtype=self.dtype, param_dtype=self.param_dtype, name="conv_offset_mask")(x)
+        offsets = offset_mask[..., :OFFSET_CHANNELS].astype(_F32)
+        mask = jax.nn.sigmoid(offset_mask[..., OFFSET_CHANNELS:].astype(_F32))
+        # torchvision / DCNv2 init: U(-1/sqrt(fan_in), 1/sqrt(fan_in)), fan_in = 9 * C_in.
+        kernel = self.param("kernel", nn.initializers.variance_scaling(1 / 3, "fan_in", "uniform"),
+                            (KERNEL_SIZE, KERNEL_SIZE, in_channels, self.features), self.param_dtype)
+        bias = self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype)
+        return deform_conv2d(x.astype(self.dtype), offsets, mask, kernel.astype(self.dtype),
+                             bias.astype(self.dtype))

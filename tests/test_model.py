@@ -1,0 +1,101 @@
+"""The cascade end to end: shapes for several N/H/W, size errors, jit and grad."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ctmvs_jax.config import CTMVSNetConfig
+from ctmvs_jax.model import CTMVSNet, check_image_size
+
+SMALL = CTMVSNetConfig(ndepths=(16, 8, 8))
+
+
+def _inputs(batch, views, height, width, num_depth=32, seed=0):
+    rng = np.random.default_rng(seed)
+    images = rng.uniform(size=(batch, views, 3, height, width)).astype(np.float32)
+    proj = {}
+    for stage, scale in ((1, 0.25), (2, 0.5), (3, 1.0)):
+        m = np.zeros((batch, views, 2, 4, 4), np.float32)
+        for v in range(views):
+            m[:, v, 0] = np.eye(4)
+            m[:, v, 0, 0, 3] = -10.0 * v
+            m[:, v, 1, :3, :3] = [[width * scale, 0, width * scale / 2],
+                                  [0, width * scale, height * scale / 2], [0, 0, 1]]
+            m[:, v, 1, 3, 3] = 1
+        proj[f"stage{stage}"] = m
+    depth_values = np.tile(np.linspace(400, 900, num_depth, dtype=np.float32), (batch, 1))
+    return images, proj, depth_values
+
+
+@pytest.mark.parametrize("batch,views,height,width", [(1, 2, 32, 64), (2, 3, 64, 32), (1, 4, 32, 32)])
+def test_output_shapes(batch, views, height, width):
+    model = CTMVSNet(SMALL)
+    images, proj, dv = _inputs(batch, views, height, width)
+    variables = jax.jit(model.init)(jax.random.PRNGKey(0), images, proj, dv)
+    out = jax.jit(model.apply)(variables, images, proj, dv)
+    for stage, (scale, d, c) in enumerate(zip((4, 2, 1), SMALL.ndepths, SMALL.feature_channels), 1):
+        h, w = height // scale, width // scale
+        o = out[f"stage{stage}"]
+        assert o["depth"].shape == (batch, h, w)
+        assert o["photometric_confidence"].shape == (batch, h, w)
+        assert o["prob_volume"].shape == (batch, d, h, w)
+        assert o["depth_values"].shape == (batch, d, h, w)
+        assert o["feature_ori"].shape == o["feature_amt"].shape == (batch, h, w, c)
+        np.testing.assert_allclose(np.asarray(o["prob_volume"]).sum(1), 1.0, rtol=1e-5)
+    assert out["depth"].shape == (batch, height, width)
+    assert np.isfinite(np.asarray(out["depth"])).all()
+
+
+def test_nhwc_input_equals_nchw():
+    model = CTMVSNet(SMALL)
+    images, proj, dv = _inputs(1, 2, 32, 32)
+    variables = jax.jit(model.init)(jax.random.PRNGKey(1), images, proj, dv)
+    a = model.apply(variables, images, proj, dv)
+    b = model.apply(variables, np.moveaxis(images, 2, -1), proj, dv, images_layout="NHWC")
+    np.testing.assert_allclose(a["stage3"]["prob_volume"], b["stage3"]["prob_volume"], atol=1e-6)
+
+
+def test_bad_sizes_raise_with_nearest_valid_size():
+    with pytest.raises(ValueError, match=r"multiples of 32.*nearest valid size 64x96"):
+        check_image_size(60, 100)
+    model = CTMVSNet(SMALL)
+    images, proj, dv = _inputs(1, 2, 32, 32)
+    with pytest.raises(ValueError, match="N >= 2"):
+        model.init(jax.random.PRNGKey(0), images[:, :1], {k: v[:, :1] for k, v in proj.items()}, dv)
+    with pytest.raises(ValueError, match="expected shape"):
+        model.init(jax.random.PRNGKey(0), images, {k: v[:, :1] for k, v in proj.items()}, dv)
+
+
+def test_config_channel_counts_follow_ndepths_and_features():
+    config = CTMVSNetConfig(ndepths=(16, 8, 8), feature_base_channels=8)
+    model = CTMVSNet(config)
+    images, proj, dv = _inputs(1, 2, 32, 32)
+    variables = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), images, proj, dv))
+    dfga = variables["params"]["DepthNet"]["dfga"]
+    assert dfga["upsample1"]["conv"]["kernel"].shape == (4, 4, 32 * 16, 16 * 8)
+    assert dfga["upsample2"]["conv"]["kernel"].shape == (4, 4, 16 * 8, 8 * 8)
+    assert dfga["output1"]["kernel"].shape == (1, 1, 18 * 8, 18 * 8)
+    assert dfga["conv0_1_0"]["conv"]["kernel"].shape == (3, 3, 8 * 8, 8)
+    with pytest.raises(ValueError, match="multiple of 8"):
+        CTMVSNetConfig(ndepths=(48, 32, 4))
+
+
+def test_jit_and_grad_through_the_whole_model():
+    model = CTMVSNet(SMALL)
+    images, proj, dv = _inputs(1, 3, 32, 32)
+    variables = jax.jit(model.init)(jax.random.PRNGKey(0), images, proj, dv)
+
+    def loss(params):
+        out, _ = model.apply({"params": params, "batch_stats": variables["batch_stats"]},
+                             images, proj, dv, train=True, mutable=["batch_stats"])
+        return sum(-jnp.log(out[f"stage{s}"]["prob_volume"][:, 0] + 1e-6).mean() for s in (1, 2, 3))
+
+    value, grads = jax.jit(jax.value_and_grad(loss))(variables["params"])
+    assert np.isfinite(float(value))
+    leaves = jax.tree_util.tree_leaves_with_path(grads)
+    assert all(np.isfinite(np.asarray(g)).all() for _, g in leaves)
+    # gradient reaches FeatureNet, AMT, the weight nets, DFGA and the U-Nets
+    norms = {jax.tree_util.keystr(p[:2]): float(jnp.abs(g).sum()) for p, g in leaves}
+    for prefix in ("feature", "AMT", "DepthNet", "cost_regularization_2"):
+        assert any(prefix in k and v > 0 for k, v in norms.items()), prefix
