@@ -1,0 +1,541 @@
+"""Loaders of the standard preprocessed MVS data sets, all returning the sample described in
+:mod:`ctmvs_jax.data.samples`.
+
+- :class:`DTUTrainDataset`: DTU as preprocessed for MVSNet (training / validation), the
+  ``Depths_raw`` high-resolution GT prepared as CasMVSNet / CT-MVSNet do.
+- :class:`MVSEvalDataset`: the DTU evaluation / general ``scan/{images,cams,pair.txt}`` layout.
+- :class:`TanksAndTemplesDataset`: T&T intermediate / advanced (``cams`` or ``cams_1``).
+- :class:`BlendedMVSDataset`: BlendedMVS low-res (576x768) for fine-tuning.
+- :func:`build_dataset`: pick one from a :class:`~ctmvs_jax.config.DataConfig`.
+
+A reference view with fewer source views than ``num_views - 1`` is handled as the official loader
+of that data set does (``few_views``): ``"pad"`` repeats its first source view (CasMVSNet's
+``general_eval``), ``"skip"`` drops the reference view (``bld_train``), ``"shrink"`` uses the
+views there are (TransMVSNet's ``tnt_eval``). A view with no source view at all is dropped. Each
+dataset logs one warning summarising what it did.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections import Counter
+from pathlib import Path
+from typing import Literal, Mapping, NamedTuple, Sequence
+
+import numpy as np
+from PIL import Image
+
+from ..config import DataConfig
+from . import io
+from .io import Camera, MVSFormatError
+from .samples import (STAGES, depth_hypotheses, nearest_pyramid, prepare_dtu_hr, resize_to,
+                      scale_mvs_input, stack_pyramids, stage_proj_matrices)
+
+logger = logging.getLogger(__name__)
+
+FewViews = Literal["pad", "skip", "shrink"]
+DTU_NUM_LIGHTS = 7
+
+__all__ = ["Meta", "MVSDataset", "DTUTrainDataset", "MVSEvalDataset", "TanksAndTemplesDataset",
+           "BlendedMVSDataset", "build_dataset", "DATASETS"]
+
+
+class Meta(NamedTuple):
+    """One sample: a scan, a lighting condition (DTU training only) and the view ids."""
+
+    scan: str
+    light: int | None
+    view_ids: tuple[int, ...]
+
+
+def _intrinsic_quarter(k: np.ndarray) -> np.ndarray:
+    k = np.array(k, dtype=np.float32, copy=True)
+    k[:2, :] /= 4.0
+    return k
+
+
+def _check_multiple_of_32(height: int, width: int, what: str) -> None:
+    if height % 32 or width % 32:
+        raise ValueError(f"{what}: expected height and width multiples of 32 (the 3D U-Net's "
+                         f"three stride-2 levels at 1/4 scale), got {height}x{width}")
+
+
+class MVSDataset:
+    """Common machinery: view selection from ``pair.txt`` files, camera caching, ``len``/``getitem``.
+
+    Subclasses set ``self.metas`` via :meth:`_add_views` and implement :meth:`_load`.
+    """
+
+    #: what the official loader of this data set does with short source lists
+    few_views_default: FewViews = "pad"
+
+    def __init__(self, config: DataConfig, split: str, num_views: int | None = None,
+                 num_depth: int | None = None, few_views: FewViews | None = None):
+        self.config = config
+        self.split = split
+        self.num_views = int(num_views if num_views is not None else config.num_views)
+        self.num_depth = int(num_depth if num_depth is not None else config.num_depth)
+        self.few_views = few_views or self.few_views_default
+        if self.num_views < 2:
+            raise ValueError(f"{type(self).__name__}: expected num_views >= 2 (a reference and at "
+                             f"least one source view), got {self.num_views}")
+        if self.few_views not in ("pad", "skip", "shrink"):
+            raise ValueError(f"{type(self).__name__}: few_views must be 'pad', 'skip' or 'shrink', "
+                             f"got {self.few_views!r}")
+        self.root = Path(config.root)
+        self.metas: list[Meta] = []
+        self._short: Counter = Counter()
+        self._empty: Counter = Counter()
+        self._cams: dict[Path, Camera] = {}
+
+    # -- building the sample list ------------------------------------------------------------
+    def _add_views(self, scan: str, pairs: list[io.Pair], lights: Sequence[int | None] = (None,)) -> None:
+        need = self.num_views - 1
+        for ref, srcs, _ in pairs:
+            if not srcs:
+                self._empty[scan] += 1
+                continue
+            if len(srcs) < need:
+                self._short[scan] += 1
+                if self.few_views == "skip":
+                    continue
+                if self.few_views == "pad":
+                    srcs = list(srcs) + [srcs[0]] * (need - len(srcs))
+            views = (ref, *srcs[:need])
+            self.metas.extend(Meta(scan, light, views) for light in lights)
+
+    def _report(self) -> None:
+        """Say once what happened to short source lists."""
+        name = type(self).__name__
+        if self._short:
+            action = {"pad": "padded by repeating the first source view (as general_eval)",
+                      "skip": "skipped (as the official bld_train loader)",
+                      "shrink": "given fewer views (as tnt_eval)"}[self.few_views]
+            detail = ", ".join(f"{scan}: {n}" for scan, n in sorted(self._short.items()))
+            logger.warning("%s(%s): %d reference views have fewer than num_views-1=%d source views "
+                           "and were %s [%s]", name, self.split, sum(self._short.values()),
+                           self.num_views - 1, action, detail)
+        if self._empty:
+            logger.warning("%s(%s): dropped %d reference views without any source view [%s]", name,
+                           self.split, sum(self._empty.values()),
+                           ", ".join(f"{s}: {n}" for s, n in sorted(self._empty.items())))
+        if not self.metas:
+            raise ValueError(f"{name}({self.split}) under {self.root.resolve()}: no samples (every "
+                             f"reference view lacks source views, or the scan list is empty)")
+
+    def _camera(self, path: Path) -> Camera:
+        cam = self._cams.get(path)
+        if cam is None:
+            cam = self._cams[path] = io.read_cam(path)
+        return cam
+
+    def _scan_list(self, list_file: str | None, packaged: tuple[str, str] | None,
+                   fallback: Path | None = None) -> list[str]:
+        if list_file:
+            return io.read_list(list_file)
+        if fallback is not None:
+            return io.read_list(fallback)
+        return io.read_list(io.packaged_list(*packaged))
+
+    # -- access --------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.metas)
+
+    def __getitem__(self, index: int) -> dict:
+        if not -len(self.metas) <= index < len(self.metas):
+            raise IndexError(f"{type(self).__name__}: index {index} out of range for "
+                             f"{len(self.metas)} samples")
+        return self._load(self.metas[index])
+
+    def _load(self, meta: Meta) -> dict:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+# ----------------------------------------------------------------------------------------------
+# DTU training set (MVSNet preprocessing + Depths_raw)
+# ----------------------------------------------------------------------------------------------
+
+class DTUTrainDataset(MVSDataset):
+    """DTU training / validation as preprocessed for MVSNet, with CasMVSNet's ``Depths_raw``::
+
+        root/Cameras/pair.txt, root/Cameras/train/{vid:08}_cam.txt   (intrinsics at 1/4 size)
+        root/Rectified/{scan}_train/rect_{vid+1:03}_{light}_r5000.png  (640x512)
+        root/Depths_raw/{scan}/depth_map_{vid:04}.pfm                 (1600x1200)
+        root/Depths_raw/{scan}/depth_visual_{vid:04}.png              (mask: value > 10)
+
+    Samples enumerate scan x reference view x lighting (7 conditions, or only
+    ``config.train_light_idx`` if >= 0), in that nesting order, for both splits (as CT-MVSNet's
+    ``dtu_yao``; no augmentation). GT depth and masks are halved (nearest), centre-cropped to the
+    ``config.height x config.width`` images, then given per stage (nearest); the sweep is
+    ``arange(depth_min, depth_min + interval * D, interval)`` with the interval scaled by
+    ``interval_scale`` (1.06).
+
+    Args:
+      config: ``root``, ``train_list`` / ``val_list`` (None: the packaged official lists),
+        ``num_views``, ``num_depth``, ``interval_scale``, ``height`` / ``width``,
+        ``train_light_idx``.
+      split: ``"train"`` or ``"val"``.
+      scans: overrides the list file.
+      few_views: default ``"skip"`` -- the official loader has no rule (DTU's pair.txt always
+        lists 10 sources); skipping keeps every sample at ``num_views`` views.
+    """
+
+    few_views_default: FewViews = "skip"
+
+    def __init__(self, config: DataConfig, split: str = "train", *, scans: Sequence[str] | None = None,
+                 num_views: int | None = None, num_depth: int | None = None,
+                 interval_scale: float | None = None, few_views: FewViews | None = None):
+        if split not in ("train", "val"):
+            raise ValueError(f"DTUTrainDataset: split must be 'train' or 'val', got {split!r}")
+        super().__init__(config, split, num_views, num_depth, few_views)
+        self.interval_scale = float(interval_scale if interval_scale is not None else config.interval_scale)
+        self.height, self.width = config.height, config.width
+        _check_multiple_of_32(self.height, self.width, "DTUTrainDataset")
+        list_file = config.train_list if split == "train" else config.val_list
+        self.scans = list(scans) if scans is not None else self._scan_list(list_file, ("dtu", split))
+        light = config.train_light_idx
+        lights = range(DTU_NUM_LIGHTS) if light < 0 else (light,)
+        pairs = io.read_pair(self.root / "Cameras" / "pair.txt")
+        for scan in self.scans:
+            for folder in (self.root / "Rectified" / f"{scan}_train", self.root / "Depths_raw" / scan):
+                if not folder.is_dir():
+                    raise FileNotFoundError(f"DTUTrainDataset: scan {scan!r} is listed but its folder "
+                                            f"is missing: expected {folder.resolve()}")
+            self._add_views(scan, pairs, lights)
+        self._report()
+
+    def _prepared(self, path: Path, reader) -> dict[str, np.ndarray]:
+        array = reader(path)
+        try:
+            prepared = prepare_dtu_hr(array, self.height, self.width).astype(np.float32)
+            return nearest_pyramid(prepared)
+        except ValueError as err:
+            raise MVSFormatError(path, None, f"{err} (expected DTU's 1600x1200 Depths_raw or a "
+                                             f"map at least twice the image size)") from None
+
+    def _load(self, meta: Meta) -> dict:
+        scan, light, view_ids = meta
+        root = self.root
+        images, extr, intr, depths, masks = [], [], [], [], []
+        depth_values = None
+        for i, vid in enumerate(view_ids):
+            img_path = root / "Rectified" / f"{scan}_train" / f"rect_{vid + 1:03d}_{light}_r5000.png"
+            img = io.read_image(img_path)
+            if img.shape[:2] != (self.height, self.width):
+                raise MVSFormatError(img_path, None, f"expected a {self.height}x{self.width} image "
+                                                     f"(DataConfig.height x width), got "
+                                                     f"{img.shape[0]}x{img.shape[1]}")
+            cam = self._camera(root / "Cameras" / "train" / f"{vid:08d}_cam.txt")
+            images.append(img)
+            extr.append(cam.extrinsic)
+            intr.append(cam.intrinsic)  # already at 1/4 of the 640x512 images
+            raw = root / "Depths_raw" / scan
+            depths.append(self._prepared(raw / f"depth_map_{vid:04d}.pfm", lambda p: io.read_pfm(p, contiguous=False)[0]))
+            masks.append(self._prepared(raw / f"depth_visual_{vid:04d}.png",
+                                        lambda p: io.read_mask(p).view(np.uint8)))
+            if i == 0:
+                interval = cam.depth_interval * self.interval_scale
+                depth_values = depth_hypotheses(cam.depth_min, interval, self.num_depth)
+        return _training_sample(images, extr, intr, depth_values, depths, masks)
+
+
+def _training_sample(images, extr, intr, depth_values, depths, masks) -> dict:
+    h, w = images[0].shape[:2]
+    src_depths = stack_pyramids(depths[1:], h, w)
+    src_masks = stack_pyramids(masks[1:], h, w)
+    return {
+        "images": np.ascontiguousarray(np.stack(images).transpose(0, 3, 1, 2)),
+        "proj_matrices": stage_proj_matrices(np.stack(extr), np.stack(intr)),
+        "depth_values": depth_values,
+        "depth": {s: depths[0][s].astype(np.float32) for s in STAGES},
+        "mask": {s: masks[0][s].astype(np.float32) for s in STAGES},
+        "src_depths": src_depths,
+        "src_masks": src_masks,
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# DTU evaluation / general layout, Tanks and Temples
+# ----------------------------------------------------------------------------------------------
+
+class MVSEvalDataset(MVSDataset):
+    """The DTU evaluation (MVSNet test) / general layout::
+
+        root/{scan}/images/{vid:08}.jpg   (or images_post/, preferred when present)
+        root/{scan}/cams/{vid:08}_cam.txt (full-resolution intrinsics)
+        root/{scan}/pair.txt
+
+    Per view, as CasMVSNet's ``general_eval``: intrinsics /4 (stage 1); the image resized to fit
+    ``max_h x max_w`` with sides floored to multiples of 32 (bilinear) and the intrinsic rows
+    scaled by the same ratios; every source view then resized to the reference view's size
+    (``fix_res=True``: to the size of the scan's first sample's reference view, the same for the
+    whole scan). The sweep: ``depth_min + i * interval`` for ``i < D`` where ``interval`` is the
+    cam's (2-field line) or ``(num_depth * interval) / D`` (3-4 fields), times ``interval_scale``.
+
+    The layout holds one image per view, so ``DataConfig.light_idx`` plays no part (MVSNet's DTU
+    test set ships lighting condition 3).
+
+    Args:
+      config: ``root``, ``test_list`` (None: the packaged DTU test list), ``num_views``,
+        ``num_depth``, ``interval_scale``, ``max_h``, ``max_w``.
+      scans: overrides the list; root: overrides ``config.root``.
+      interval_scale: overrides the config's; a ``{scan: scale}`` dict as general_eval accepts.
+      fix_res: one image size per scan (see above).
+      few_views: default ``"pad"`` (general_eval).
+    """
+
+    few_views_default: FewViews = "pad"
+    cams_dir = "cams"
+
+    def __init__(self, config: DataConfig, split: str = "test", *, scans: Sequence[str] | None = None,
+                 num_views: int | None = None, num_depth: int | None = None,
+                 interval_scale: float | Mapping[str, float] | None = None, max_h: int | None = None,
+                 max_w: int | None = None, fix_res: bool = False, few_views: FewViews | None = None,
+                 root: str | os.PathLike | None = None):
+        super().__init__(config, split, num_views, num_depth, few_views)
+        if root is not None:
+            self.root = Path(root)
+        scale = interval_scale if interval_scale is not None else config.interval_scale
+        # One float for every scan, or general_eval's per-scan dict.
+        self.interval_scale = dict(scale) if isinstance(scale, Mapping) else float(scale)
+        self.max_h = int(max_h if max_h is not None else config.max_h)
+        self.max_w = int(max_w if max_w is not None else config.max_w)
+        self.fix_res = fix_res
+        self.scans = list(scans) if scans is not None else self._default_scans()
+        for scan in self.scans:
+            self._add_views(scan, io.read_pair(self.root / scan / "pair.txt"))
+        self._report()
+        self._scan_size: dict[str, tuple[int, int]] = {}
+
+    def _default_scans(self) -> list[str]:
+        return self._scan_list(self.config.test_list, ("dtu", "test"))
+
+    def _image_path(self, scan: str, vid: int) -> Path:
+        post = self.root / scan / "images_post" / f"{vid:08d}.jpg"
+        return post if post.is_file() else self.root / scan / "images" / f"{vid:08d}.jpg"
+
+    def _cam_path(self, scan: str, vid: int) -> Path:
+        return self.root / scan / self.cams_dir / f"{vid:08d}_cam.txt"
+
+    def _sweep(self, scan: str, cam: Camera) -> tuple[float, float]:
+        """``(depth_min, interval)`` of the sweep from a reference camera (general_eval's rule)."""
+        interval = cam.depth_interval
+        if cam.num_depth is not None:
+            depth_max = cam.depth_min + cam.num_depth * cam.depth_interval
+            interval = (depth_max - cam.depth_min) / self.num_depth
+        scale = self.interval_scale
+        if isinstance(scale, dict):
+            if scan not in scale:
+                raise KeyError(f"MVSEvalDataset: interval_scale has no entry for scan {scan!r}")
+            scale = scale[scan]
+        return cam.depth_min, interval * scale
+
+    def _target_size(self, scan: str, ref_size: tuple[int, int]) -> tuple[int, int]:
+        if not self.fix_res:
+            return ref_size
+        if scan not in self._scan_size:
+            first = next(m for m in self.metas if m.scan == scan)
+            path = io.require_file(self._image_path(scan, first.view_ids[0]), "image")
+            with Image.open(path) as im:
+                w, h = im.size
+            probe, _ = scale_mvs_input(np.zeros((h, w), np.uint8), np.eye(3, dtype=np.float32),
+                                       self.max_w, self.max_h)
+            self._scan_size[scan] = probe.shape[:2]
+        return self._scan_size[scan]
+
+    def _load(self, meta: Meta) -> dict:
+        scan, _, view_ids = meta
+        images, extr, intr = [], [], []
+        depth_values, image_size, target = None, None, None
+        for i, vid in enumerate(view_ids):
+            img = io.read_image(self._image_path(scan, vid))
+            cam = self._camera(self._cam_path(scan, vid))
+            if i == 0:
+                image_size = img.shape[:2]
+                depth_min, interval = self._sweep(scan, cam)
+                depth_values = depth_hypotheses(depth_min, interval, self.num_depth, half_open_end=True)
+            img, k = scale_mvs_input(img, _intrinsic_quarter(cam.intrinsic), self.max_w, self.max_h)
+            if i == 0:
+                target = self._target_size(scan, img.shape[:2])
+            img, k = resize_to(img, k, *target)
+            images.append(img)
+            extr.append(cam.extrinsic)
+            intr.append(k)
+        return {
+            "images": np.ascontiguousarray(np.stack(images).transpose(0, 3, 1, 2)),
+            "proj_matrices": stage_proj_matrices(np.stack(extr), np.stack(intr)),
+            "depth_values": depth_values,
+            "scan": scan,
+            "view_ids": np.asarray(view_ids, np.int32),
+            "image_size": np.asarray(image_size, np.int32),
+        }
+
+
+class TanksAndTemplesDataset(MVSEvalDataset):
+    """Tanks and Temples (intermediate / advanced) in the MVSNet layout::
+
+        root/{intermediate|advanced}/{Scene}/images/{vid:08}.jpg
+        root/{intermediate|advanced}/{Scene}/{cams|cams_1}/{vid:08}_cam.txt
+        root/{intermediate|advanced}/{Scene}/pair.txt
+
+    ``config.root`` may also be the split folder itself. Defaults follow the official T&T script:
+    10 views, interval scale 1.0 (the preset), the whole input resolution (bounded by
+    ``max_h x max_w``: 1088 x 1920 in the ``tnt`` preset, so 1920x1080 frames become 1920x1056),
+    one size per scene (``fix_res=True``), and short source lists shrink the sample
+    (``"shrink"``). Each reference view's sweep comes from its own cam: with
+    ``config.tnt_cams == "cams_1"`` the depth line is TransMVSNet's ``depth_min depth_max``
+    (2 fields; 4 fields: the 4th is the max), ``interval = (max - min) / D``; with ``"cams"`` the
+    general rule of :class:`MVSEvalDataset`.
+    """
+
+    few_views_default: FewViews = "shrink"
+
+    def __init__(self, config: DataConfig, split: str = "test", *, scans: Sequence[str] | None = None,
+                 num_views: int | None = None, fix_res: bool = True, **kwargs):
+        if config.tnt_cams not in ("cams", "cams_1"):
+            raise ValueError(f"TanksAndTemplesDataset: tnt_cams must be 'cams' or 'cams_1', got "
+                             f"{config.tnt_cams!r}")
+        if config.tnt_split not in ("intermediate", "advanced"):
+            raise ValueError(f"TanksAndTemplesDataset: tnt_split must be 'intermediate' or "
+                             f"'advanced', got {config.tnt_split!r}")
+        self.cams_dir = config.tnt_cams
+        base = Path(kwargs.pop("root", None) or config.root)
+        root = base / config.tnt_split if (base / config.tnt_split).is_dir() else base
+        super().__init__(config, split, scans=scans, num_views=num_views, fix_res=fix_res,
+                         root=root, **kwargs)
+
+    def _default_scans(self) -> list[str]:
+        return self._scan_list(self.config.test_list, ("tnt", self.config.tnt_split))
+
+    def _image_path(self, scan: str, vid: int) -> Path:
+        return self.root / scan / "images" / f"{vid:08d}.jpg"
+
+    def _sweep(self, scan: str, cam: Camera) -> tuple[float, float]:
+        if self.cams_dir == "cams":
+            return super()._sweep(scan, cam)
+        if cam.depth_max is not None:
+            depth_max = cam.depth_max
+        elif cam.num_depth is not None:
+            depth_max = cam.depth_min + cam.num_depth * cam.depth_interval
+        else:  # TransMVSNet's cams_1: "depth_min depth_max"
+            depth_max = cam.depth_interval
+        return cam.depth_min, (depth_max - cam.depth_min) / self.num_depth
+
+
+# ----------------------------------------------------------------------------------------------
+# BlendedMVS
+# ----------------------------------------------------------------------------------------------
+
+class BlendedMVSDataset(MVSDataset):
+    """BlendedMVS low-res (768x576) as the official ``bld_train`` loader reads it::
+
+        root/{PID}/blended_images/{vid:08}.jpg
+        root/{PID}/cams/{vid:08}_cam.txt      (4-field depth line: min interval num max)
+        root/{PID}/cams/pair.txt
+        root/{PID}/rendered_depth_maps/{vid:08}.pfm
+        root/training_list.txt, root/validation_list.txt
+
+    Intrinsics /4 (stage 1); the sweep ``depth_min + i * (max - min) / D``; the mask is
+    ``depth_min <= depth <= depth_min + interval * (D - 1)``. Source-view masks use each source
+    camera's own range. Reference views with fewer than ``num_views - 1`` sources are skipped.
+
+    Args:
+      config: ``root``, ``train_list`` / ``val_list`` (None: ``root/training_list.txt`` /
+        ``root/validation_list.txt``), ``num_views`` (4 in the preset), ``num_depth``,
+        ``height`` / ``width`` (576 x 768).
+    """
+
+    few_views_default: FewViews = "skip"
+
+    def __init__(self, config: DataConfig, split: str = "train", *, scans: Sequence[str] | None = None,
+                 num_views: int | None = None, num_depth: int | None = None,
+                 few_views: FewViews | None = None):
+        if split not in ("train", "val"):
+            raise ValueError(f"BlendedMVSDataset: split must be 'train' or 'val', got {split!r}")
+        super().__init__(config, split, num_views, num_depth, few_views)
+        self.height, self.width = config.height, config.width
+        _check_multiple_of_32(self.height, self.width, "BlendedMVSDataset")
+        list_file = config.train_list if split == "train" else config.val_list
+        default = self.root / ("training_list.txt" if split == "train" else "validation_list.txt")
+        self.scans = list(scans) if scans is not None else self._scan_list(list_file, None, default)
+        for scan in self.scans:
+            self._add_views(scan, io.read_pair(self.root / scan / "cams" / "pair.txt"))
+        self._report()
+
+    def _sweep(self, path: Path, cam: Camera) -> tuple[float, float]:
+        if cam.depth_max is None:
+            raise MVSFormatError(path, None, "expected the 4-field depth line 'DEPTH_MIN "
+                                             "DEPTH_INTERVAL DEPTH_NUM DEPTH_MAX' of BlendedMVS "
+                                             f"(got {len(cam.depth_fields)} fields)")
+        return cam.depth_min, (cam.depth_max - cam.depth_min) / self.num_depth
+
+    def _load(self, meta: Meta) -> dict:
+        scan, _, view_ids = meta
+        base = self.root / scan
+        images, extr, intr, depths, masks = [], [], [], [], []
+        depth_values = None
+        for i, vid in enumerate(view_ids):
+            img_path = base / "blended_images" / f"{vid:08d}.jpg"
+            img = io.read_image(img_path)
+            if img.shape[:2] != (self.height, self.width):
+                raise MVSFormatError(img_path, None, f"expected a {self.height}x{self.width} image "
+                                                     f"(DataConfig.height x width), got "
+                                                     f"{img.shape[0]}x{img.shape[1]}")
+            cam_path = base / "cams" / f"{vid:08d}_cam.txt"
+            cam = self._camera(cam_path)
+            depth_min, interval = self._sweep(cam_path, cam)
+            depth_path = base / "rendered_depth_maps" / f"{vid:08d}.pfm"
+            depth = io.read_pfm(depth_path)[0]
+            if depth.shape != img.shape[:2]:
+                raise MVSFormatError(depth_path, None, f"expected a {img.shape[0]}x{img.shape[1]} "
+                                                       f"depth map (the image's size), got "
+                                                       f"{depth.shape[0]}x{depth.shape[1]}")
+            depth_end = interval * (self.num_depth - 1) + depth_min
+            mask = ((depth >= depth_min) & (depth <= depth_end)).astype(np.float32)
+            images.append(img)
+            extr.append(cam.extrinsic)
+            intr.append(_intrinsic_quarter(cam.intrinsic))
+            depths.append(nearest_pyramid(depth))
+            masks.append(nearest_pyramid(mask))
+            if i == 0:
+                depth_values = depth_hypotheses(depth_min, interval, self.num_depth)
+        return _training_sample(images, extr, intr, depth_values, depths, masks)
+
+
+# ----------------------------------------------------------------------------------------------
+# Factory
+# ----------------------------------------------------------------------------------------------
+
+DATASETS = {
+    "dtu": "DTUTrainDataset for train/val, MVSEvalDataset for test",
+    "dtu_eval": "MVSEvalDataset",
+    "general": "MVSEvalDataset",
+    "blendedmvs": "BlendedMVSDataset (train/val)",
+    "tnt": "TanksAndTemplesDataset",
+}
+
+
+def build_dataset(config: DataConfig, split: str = "train", **kwargs) -> MVSDataset:
+    """The loader ``config.dataset`` names, for ``split`` (``"train"``, ``"val"`` or ``"test"``).
+
+    ``dtu`` gives :class:`DTUTrainDataset` for train/val and :class:`MVSEvalDataset` (the DTU
+    evaluation layout at ``config.root``) for test; ``dtu_eval`` / ``general`` always the latter;
+    ``blendedmvs`` :class:`BlendedMVSDataset`; ``tnt`` :class:`TanksAndTemplesDataset`. Extra
+    keyword arguments go to the constructor.
+    """
+    if split not in ("train", "val", "test"):
+        raise ValueError(f"build_dataset: split must be 'train', 'val' or 'test', got {split!r}")
+    kind = config.dataset
+    if kind == "dtu":
+        if split == "test":
+            return MVSEvalDataset(config, "test", **kwargs)
+        return DTUTrainDataset(config, split, **kwargs)
+    if kind in ("dtu_eval", "general"):
+        return MVSEvalDataset(config, split, **kwargs)
+    if kind == "blendedmvs":
+        return BlendedMVSDataset(config, "val" if split == "test" else split, **kwargs)
+    if kind == "tnt":
+        return TanksAndTemplesDataset(config, split, **kwargs)
+    raise ValueError(f"build_dataset: unknown dataset {kind!r}; expected one of "
+                     + "; ".join(f"{k} ({v})" for k, v in DATASETS.items()))
