@@ -13,7 +13,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from ctmvs_jax.layers import ConvBnReLU, DeconvBnReLU
+from ctmvs_jax.layers import Conv, ConvBnReLU, DeconvBnReLU
 
 
 class CostRegNet(nn.Module):
@@ -56,6 +56,6 @@ class CostRegNet(nn.Module):
         x = conv4 + up3d("conv7", 4 * c)(x, train)
         x = conv2 + up3d("conv9", 2 * c)(x, train)
         x = conv0 + up3d("conv11", c)(x, train)
-        logits = nn.Conv(1, (3, 3, 3), padding=[(1, 1)] * 3, use_bias=False, dtype=self.dtype,
-                         name="prob")(x)
+        logits = Conv(1, (3, 3, 3), padding=[(1, 1)] * 3, use_bias=False, dtype=self.dtype,
+                      name="prob")(x)
         return logits[..., 0]

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ctmvs_jax.layers import BatchNorm, conv_transpose_subpixel
+from ctmvs_jax.layers import BatchNorm, conv3d_depth_folded, conv_nd, conv_transpose_subpixel
 
 
 def _conv_transpose_reference(x, kernel, stride, padding, output_padding):
@@ -30,20 +30,39 @@ def _conv_transpose_reference(x, kernel, stride, padding, output_padding):
     ((2, 5, 7, 6), 4, 1, 0),        # DFGA Deconv2d k4 s2 p1
     ((1, 4, 3, 5, 4), 3, 1, 1),     # U-Net Deconv3d k3 s2 p1 op1
 ])
-def test_subpixel_transposed_conv_is_exact(shape, kernel_size, padding, output_padding):
+@pytest.mark.parametrize("combine_phases", [False, True])
+def test_subpixel_transposed_conv_is_exact(shape, kernel_size, padding, output_padding, combine_phases):
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.normal(size=shape), jnp.float32)
     ndim = len(shape) - 2
     kernel = jnp.asarray(rng.normal(size=(kernel_size,) * ndim + (shape[-1], 3)), jnp.float32)
-    ours = conv_transpose_subpixel(x, kernel, 2, padding, output_padding)
+    ours_fn = lambda x, k, s, p, op: conv_transpose_subpixel(x, k, s, p, op, combine_phases)
+    ours = ours_fn(x, kernel, 2, padding, output_padding)
     ref = _conv_transpose_reference(x, kernel, 2, padding, output_padding)
     assert ours.shape == ref.shape == (shape[0],) + tuple(2 * s for s in shape[1:-1]) + (3,)
     np.testing.assert_allclose(ours, ref, atol=1e-4)
     cotangent = jnp.asarray(rng.normal(size=ref.shape), jnp.float32)
     loss = lambda fn: lambda x, k: jnp.sum(fn(x, k, 2, padding, output_padding) * cotangent)
-    ours_grads = jax.grad(loss(conv_transpose_subpixel), argnums=(0, 1))(x, kernel)
+    ours_grads = jax.grad(loss(ours_fn), argnums=(0, 1))(x, kernel)
     ref_grads = jax.grad(loss(_conv_transpose_reference), argnums=(0, 1))(x, kernel)
     for a, b in zip(ours_grads, ref_grads):
+        np.testing.assert_allclose(a, b, atol=1e-3, rtol=1e-5)
+
+
+@pytest.mark.parametrize("kernel_size,stride,padding", [(3, 1, 1), (3, 2, 1), (1, 1, 0), (2, 1, 0)])
+def test_depth_folded_conv3d_equals_plain_conv(kernel_size, stride, padding):
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.normal(size=(2, 6, 8, 10, 5)), jnp.float32)
+    kernel = jnp.asarray(rng.normal(size=(kernel_size,) * 3 + (5, 4)), jnp.float32)
+    args = ((stride,) * 3, [(padding, padding + (kernel_size == 2))] * 3)
+    ours = conv3d_depth_folded(x, kernel, *args)
+    ref = conv_nd(x, kernel, *args)
+    assert ours.shape == ref.shape
+    np.testing.assert_allclose(ours, ref, atol=1e-4)
+    cotangent = jnp.asarray(rng.normal(size=ref.shape), jnp.float32)
+    grads = [jax.grad(lambda x, k: jnp.sum(fn(x, k, *args) * cotangent), argnums=(0, 1))(x, kernel)
+             for fn in (conv3d_depth_folded, conv_nd)]
+    for a, b in zip(*grads):
         np.testing.assert_allclose(a, b, atol=1e-3, rtol=1e-5)
 
 
