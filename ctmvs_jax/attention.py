@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from ctmvs_jax.geometry import resize_bilinear
+from ctmvs_jax.layers import Conv
 
 LINEAR_ATTENTION_EPS = 1e-6
 
@@ -109,8 +110,8 @@ class PatchEmbed(nn.Module):
     @nn.compact
     def __call__(self, features: jax.Array):
         p = self.patch_size
-        x = nn.Conv(self.embed_dim, (p, p), strides=p, padding="VALID", dtype=self.dtype,
-                    kernel_init=nn.initializers.xavier_uniform(), name="proj")(features)
+        x = Conv(self.embed_dim, (p, p), strides=p, padding=((0, 0), (0, 0)), dtype=self.dtype,
+                 kernel_init=nn.initializers.xavier_uniform(), name="proj")(features)
         views, height, width, _ = x.shape
         x = x + sine_position_encoding(self.embed_dim, height, width).astype(x.dtype)
         tokens = x.reshape(views, height * width, self.embed_dim)
@@ -194,13 +195,12 @@ class AMT(nn.Module):
                 outputs.append(amt_out)
                 continue
             batch, views, height, width, channels = features.shape
-            reduced = nn.Conv(channels, (1, 1), use_bias=False, dtype=self.dtype,
-                              kernel_init=nn.initializers.xavier_uniform(),
-                              name=f"dim_reduction_{stage}")(amt_out)
-            upsampled = resize_bilinear(reduced, height, width, spatial_axes=(2, 3))
-            merged = (upsampled + features).reshape(batch * views, height, width, channels)
-            smoothed = nn.Conv(channels, (3, 3), padding=((1, 1), (1, 1)), use_bias=False,
-                               dtype=self.dtype, kernel_init=nn.initializers.xavier_uniform(),
-                               name=f"smooth_{stage}")(merged)
+            xavier = nn.initializers.xavier_uniform()
+            reduced = Conv(channels, (1, 1), use_bias=False, dtype=self.dtype, kernel_init=xavier,
+                           name=f"dim_reduction_{stage}")(amt_out.reshape(batch * views, *amt_out.shape[2:]))
+            upsampled = resize_bilinear(reduced, height, width, spatial_axes=(1, 2))
+            merged = upsampled + features.reshape(batch * views, height, width, channels)
+            smoothed = Conv(channels, (3, 3), use_bias=False, dtype=self.dtype, kernel_init=xavier,
+                            name=f"smooth_{stage}")(merged)
             outputs.append(smoothed.reshape(batch, views, height, width, channels))
         return outputs

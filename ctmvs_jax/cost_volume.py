@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from ctmvs_jax.geometry import warp_features
-from ctmvs_jax.layers import ConvBnReLU, DeconvBnReLU
+from ctmvs_jax.layers import Conv, ConvBnReLU, DeconvBnReLU
 
 
 class SourceViewCost(nn.Module):
@@ -122,7 +122,7 @@ class DFGA(nn.Module):
             coarse_to_fine[..., None, :], fine_to_fine[..., None, :],
             fine_cost.transpose(0, 2, 3, 4, 1)], axis=-2)  # [B, H, W, C + 2, D]
         flat = stacked.reshape(batch, height, width, (channels + 2) * depth)
-        out = nn.Conv((channels + 2) * depth, (1, 1), dtype=self.dtype, name=f"output{level}")(flat)
+        out = Conv((channels + 2) * depth, (1, 1), dtype=self.dtype, name=f"output{level}")(flat)
         return out.reshape(batch, height, width, channels + 2, depth).transpose(0, 4, 1, 2, 3)
 
 

@@ -27,16 +27,20 @@ How the fast version works (and why), see ``benchmarks/bench_dcn.py`` for the nu
   table ``P[pixel, k, :] = inputs[pixel] @ kernel[k]`` (one matmul, ``[B*H*W*9, C_out]``) and
   then gather ``C_out``-wide rows instead of ``C_in``-wide ones (4x fewer bytes for the
   32 -> 8 head) and need no matmul after the sampling.
-* **One fused pass.** On XLA:CPU every materialised intermediate is expensive (fresh pages),
-  and a gather is only fused into elementwise consumers, not into reductions or dots. So the
-  forward pass writes the 36 (tap, corner) gathers as one elementwise sum, which XLA fuses into
-  a single loop that reads the table and writes only the ``[B, H, W, C_out]`` output. A single
-  batched gather ``[B, H, W, 9, 4, C]`` followed by a reduction is 3-6x slower.
-* **Custom VJP.** Autodiff of 36 gathers gives 36 full-size scatters (very slow); the batched
-  form materialises ``[B, H, W, 9, 4, C]`` twice. The hand-written backward loops (``lax.scan``)
-  over the 36 (tap, corner) terms: each step computes the corner dot products for the offset /
-  mask gradients and scatter-adds its ``[B, H, W, C_out]`` update into the table gradient in
-  place, so no large temporary is ever alive.
+* **One fused pass per tap.** On XLA:CPU every materialised intermediate is expensive (fresh
+  pages), and a gather is only fused into elementwise consumers, not into reductions or dots.
+  So the forward pass is a ``lax.scan`` over the 3 kernel rows whose body adds the 12
+  (tap, corner) gathers times their weights to the ``[B, H, W, C_out]`` accumulator: XLA fuses
+  each step into one loop that reads table rows and writes only the accumulator. A single batched gather
+  ``[B, H, W, 9, 4, C]`` followed by a reduction is 3-6x slower. (A fully unrolled 36-gather
+  sum is as fast alone, but XLA fuses it into a consumer reduction such as BatchNorm
+  statistics and then materialises every gather, ~6x slower; the loop carry prevents that.)
+* **Custom VJP.** Autodiff of the gathers gives full-size scatters or materialises the
+  ``[B, H, W, 9, 4, C]`` tensor. The hand-written backward is two scans over taps: one
+  computes the 4 corner dot products ``<table[row], out_grad>`` per tap (for the offset and
+  mask gradients), the other scatter-adds each corner's ``[B, H, W, C_out]`` updates into the
+  table gradient in place; no large temporary is ever alive, and the two loops run
+  concurrently.
 """
 
 from __future__ import annotations
@@ -102,32 +106,30 @@ def deform_conv2d_reference(
 ) -> jax.Array:
     """Plain, obviously-correct DCNv2 (slow; for tests). Same contract as :func:`deform_conv2d`.
 
-    For every tap it gathers the 4 bilinear corners with explicit validity masks, forms the
-    masked bilinear sample ``[B, H, W, C_in]``, and contracts all taps with the kernel at the end.
+    Gathers the 4 bilinear corners of every tap with explicit validity masks (one advanced-index
+    gather ``[B, H, W, 9, 4, C_in]``), forms the masked bilinear samples ``[B, H, W, 9, C_in]``
+    and contracts taps and channels with the kernel at the end.
     """
     _check_shapes(inputs, offsets, mask, kernel)
-    batch, height, width, _ = inputs.shape
-    sample_y, sample_x = tap_sample_coordinates(offsets)
-    batch_index = jnp.arange(batch)[:, None, None]
-    columns = []
-    for tap in range(NUM_TAPS):
-        y, x = sample_y[..., tap], sample_x[..., tap]
-        y_low, x_low = jnp.floor(y), jnp.floor(x)
-        frac_y, frac_x = y - y_low, x - x_low
-        sample = 0.0
-        for row_step, col_step in CORNERS:
-            corner_y, corner_x = y_low + row_step, x_low + col_step
-            weight_y = frac_y if row_step else 1.0 - frac_y
-            weight_x = frac_x if col_step else 1.0 - frac_x
-            inside = (corner_y >= 0) & (corner_y <= height - 1) & (corner_x >= 0) & (corner_x <= width - 1)
-            row = jnp.clip(corner_y, 0, height - 1).astype(jnp.int32)
-            col = jnp.clip(corner_x, 0, width - 1).astype(jnp.int32)
-            value = inputs[batch_index, row, col].astype(_F32)  # [B, H, W, C_in]
-            sample = sample + jnp.where(inside, weight_y * weight_x, 0.0)[..., None] * value
-        columns.append(sample * mask[..., tap, None].astype(_F32))
-    columns = jnp.stack(columns, axis=3)  # [B, H, W, 9, C_in]
-    taps_kernel = kernel.reshape(NUM_TAPS, *kernel.shape[2:]).astype(_F32)  # [9, C_in, C_out]
-    out = jnp.einsum("bhwkc,kco->bhwo", columns, taps_kernel, precision=lax.Precision.HIGHEST)
+    batch, height, width, in_channels = inputs.shape
+    sample_y, sample_x = tap_sample_coordinates(offsets)  # [B, H, W, 9]
+    y_low, x_low = jnp.floor(sample_y)[..., None], jnp.floor(sample_x)[..., None]
+    frac_y, frac_x = sample_y[..., None] - y_low, sample_x[..., None] - x_low
+    row_step = jnp.array([step for step, _ in CORNERS], _F32)  # [4]
+    col_step = jnp.array([step for _, step in CORNERS], _F32)
+    corner_y, corner_x = y_low + row_step, x_low + col_step  # [B, H, W, 9, 4]
+    weight_y = jnp.where(row_step == 1, frac_y, 1.0 - frac_y)
+    weight_x = jnp.where(col_step == 1, frac_x, 1.0 - frac_x)
+    inside = (corner_y >= 0) & (corner_y <= height - 1) & (corner_x >= 0) & (corner_x <= width - 1)
+    corner_weights = jnp.where(inside, weight_y * weight_x, 0.0)
+    rows = jnp.clip(corner_y, 0, height - 1).astype(jnp.int32)
+    cols = jnp.clip(corner_x, 0, width - 1).astype(jnp.int32)
+    batch_index = jnp.arange(batch)[:, None, None, None, None]
+    corner_values = inputs[batch_index, rows, cols].astype(_F32)  # [B, H, W, 9, 4, C_in]
+    samples = jnp.sum(corner_weights[..., None] * corner_values, axis=4)  # [B, H, W, 9, C_in]
+    samples = samples * mask[..., None].astype(_F32)
+    taps_kernel = kernel.reshape(NUM_TAPS, in_channels, -1).astype(_F32)  # [9, C_in, C_out]
+    out = jnp.einsum("bhwkc,kco->bhwo", samples, taps_kernel, precision=lax.Precision.HIGHEST)
     if bias is not None:
         out = out + bias.astype(_F32)
     return out.astype(inputs.dtype)
@@ -136,34 +138,32 @@ def deform_conv2d_reference(
 # ----------------------------------------------------------------------------- fast version
 
 
-def _tap_corners(sample_y, sample_x, tap):
-    """The 4 bilinear corners of one tap, as rows of the projected table.
+def _corner_term(sample_y, sample_x, tap, row_step, col_step):
+    """One bilinear corner of one tap, as rows of the projected table.
 
     Args:
       sample_y, sample_x: ``[9, B, H, W]`` float32 sampling coordinates (tap-major).
-      tap: int32 scalar (may be traced), the tap ``k``.
+      tap: the tap ``k``; row_step, col_step: the corner (0 or 1 each). Python ints or int32
+        scalars (traced inside loops).
 
     Returns:
-      ``(corners, frac_y, frac_x)``: ``corners`` lists, in :data:`CORNERS` order, tuples
-      ``(rows, inside, weight)`` of ``[B, H, W]`` arrays: the int32 table row
-      ``pixel * 9 + tap`` (clamped into the image), whether the corner lies in the image, and its
-      bilinear weight (ignoring ``inside``); ``frac_*`` = coordinate - floor(coordinate).
+      ``(rows, inside, weight)``, each ``[B, H, W]``: the int32 table row ``pixel * 9 + tap`` of
+      the corner (clamped into the image), whether the corner lies in the image, and its
+      float32 bilinear weight (ignoring ``inside``).
     """
     _, batch, height, width = sample_y.shape
     y, x = sample_y[tap], sample_x[tap]
     y_low, x_low = jnp.floor(y), jnp.floor(x)
     frac_y, frac_x = y - y_low, x - x_low
+    corner_y, corner_x = y_low + row_step, x_low + col_step
+    pixel_row = jnp.clip(corner_y, 0, height - 1).astype(jnp.int32)
+    pixel_col = jnp.clip(corner_x, 0, width - 1).astype(jnp.int32)
     pixel_base = (jnp.arange(batch, dtype=jnp.int32) * (height * width))[:, None, None]
-    corners = []
-    for row_step, col_step in CORNERS:
-        corner_y, corner_x = y_low + row_step, x_low + col_step
-        pixel_row = jnp.clip(corner_y, 0, height - 1).astype(jnp.int32)
-        pixel_col = jnp.clip(corner_x, 0, width - 1).astype(jnp.int32)
-        rows = (pixel_base + pixel_row * width + pixel_col) * NUM_TAPS + tap
-        inside = (corner_y >= 0) & (corner_y <= height - 1) & (corner_x >= 0) & (corner_x <= width - 1)
-        weight = (frac_y if row_step else 1.0 - frac_y) * (frac_x if col_step else 1.0 - frac_x)
-        corners.append((rows, inside, weight))
-    return corners, frac_y, frac_x
+    rows = (pixel_base + pixel_row * width + pixel_col) * NUM_TAPS + tap
+    inside = (corner_y >= 0) & (corner_y <= height - 1) & (corner_x >= 0) & (corner_x <= width - 1)
+    weight = (jnp.where(row_step == 1, frac_y, 1.0 - frac_y)
+              * jnp.where(col_step == 1, frac_x, 1.0 - frac_x))
+    return rows, inside, weight
 
 
 def _gather_rows(table, rows):
@@ -201,18 +201,20 @@ def _sample_projected(table, sample_y, sample_x, mask):
     """
     _, batch, height, width = sample_y.shape
 
-    def add_tap(out, tap):
-        corners, _, _ = _tap_corners(sample_y, sample_x, tap)
-        for rows, inside, weight in corners:
-            corner_weight = jnp.where(inside, weight * mask[tap], 0.0)
-            out = out + _gather_rows(table, rows).astype(_F32) * corner_weight[..., None]
+    def add_kernel_row(out, kernel_row):
+        for kernel_col in range(KERNEL_SIZE):
+            tap = kernel_row * KERNEL_SIZE + kernel_col
+            for row_step, col_step in CORNERS:
+                rows, inside, weight = _corner_term(sample_y, sample_x, tap, row_step, col_step)
+                corner_weight = jnp.where(inside, weight * mask[tap], 0.0)
+                out = out + _gather_rows(table, rows).astype(_F32) * corner_weight[..., None]
         return out, None
 
-    # A loop over taps (not one fused 36-gather sum): the loop carry is always materialised, so
-    # XLA cannot fuse the sum into a consumer reduction (e.g. BatchNorm statistics), which
-    # would materialise every gather separately and be ~6x slower.
+    # A loop over the 3 kernel rows (12 gathers per step), not one fused 36-gather sum: the
+    # loop carry is always materialised, so XLA cannot fuse the sum into a consumer reduction
+    # (e.g. BatchNorm statistics), which would materialise every gather separately (~6x slower).
     out = jnp.zeros((batch, height, width, table.shape[1]), _F32)
-    out, _ = lax.scan(add_tap, out, jnp.arange(NUM_TAPS, dtype=jnp.int32))
+    out, _ = lax.scan(add_kernel_row, out, jnp.arange(KERNEL_SIZE, dtype=jnp.int32))
     return out
 
 
@@ -226,22 +228,30 @@ def _sample_projected_bwd(residuals, out_grad):
     With ``d_c = <table[row_c], out_grad>`` for the 4 corners (0 when outside) and the
     fractions ``fy, fx``: ``d mask = sum_c w_c d_c``,
     ``d y = mask * ((1 - fx)(d_10 - d_00) + fx (d_11 - d_01))`` and symmetrically for ``x``.
+    The dot products and the scatter-adds are two independent scans over the taps, so XLA runs
+    them concurrently (each is a single-threaded loop on XLA:CPU).
     """
     table, sample_y, sample_x, mask = residuals
     out_grad = out_grad.astype(_F32)
+    taps = jnp.arange(NUM_TAPS, dtype=jnp.int32)
 
-    def tap_grads(table_grad, tap):
-        corners, _, _ = _tap_corners(sample_y, sample_x, tap)
-        corner_dots = []
-        for rows, inside, weight in corners:
+    def tap_corner_dots(carry, tap):
+        dots = []
+        for row_step, col_step in CORNERS:
+            rows, inside, _ = _corner_term(sample_y, sample_x, tap, row_step, col_step)
             corner_dot = _dot_last_axis(_gather_rows(table, rows).astype(_F32), out_grad)
-            corner_dots.append(jnp.where(inside, corner_dot, 0.0))
+            dots.append(jnp.where(inside, corner_dot, 0.0))
+        return carry, jnp.stack(dots)
+
+    def scatter_tap(table_grad, tap):
+        for row_step, col_step in CORNERS:
+            rows, inside, weight = _corner_term(sample_y, sample_x, tap, row_step, col_step)
             updates = jnp.where(inside, weight * mask[tap], 0.0)[..., None] * out_grad
             table_grad = _scatter_add_rows(table_grad, rows, updates)
-        return table_grad, jnp.stack(corner_dots)
+        return table_grad, None
 
-    table_grad = jnp.zeros(table.shape, _F32)
-    table_grad, corner_dots = lax.scan(tap_grads, table_grad, jnp.arange(NUM_TAPS, dtype=jnp.int32))
+    _, corner_dots = lax.scan(tap_corner_dots, (), taps)  # [9, 4, B, H, W]
+    table_grad, _ = lax.scan(scatter_tap, jnp.zeros(table.shape, _F32), taps)
     dot_00, dot_01, dot_10, dot_11 = jnp.moveaxis(corner_dots, 1, 0)  # each [9, B, H, W]
     frac_y = sample_y - jnp.floor(sample_y)
     frac_x = sample_x - jnp.floor(sample_x)
@@ -250,6 +260,7 @@ def _sample_projected_bwd(residuals, out_grad):
     y_grad = mask * ((1 - frac_x) * (dot_10 - dot_00) + frac_x * (dot_11 - dot_01))
     x_grad = mask * ((1 - frac_y) * (dot_01 - dot_00) + frac_y * (dot_11 - dot_10))
     return table_grad.astype(table.dtype), y_grad, x_grad, mask_grad
+
 
 _sample_projected.defvjp(_sample_projected_fwd, _sample_projected_bwd)
 

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 
 from ctmvs_jax.deform_conv import DeformConv2d
 from ctmvs_jax.geometry import upsample_nearest2x
-from ctmvs_jax.layers import BatchNorm, ConvBnReLU
+from ctmvs_jax.layers import BatchNorm, Conv, ConvBnReLU
 
 
 class FeatureNet(nn.Module):
@@ -61,10 +61,10 @@ class FeatureNet(nn.Module):
         conv2 = self._conv("conv2_2", 4 * c, 3)(conv2, train, groups)
 
         stage1 = self._head("out1", conv2, 1, 4 * c, train, groups)
-        inner = upsample_nearest2x(conv2) + nn.Conv(4 * c, (1, 1), dtype=self.dtype,
+        inner = upsample_nearest2x(conv2) + Conv(4 * c, (1, 1), dtype=self.dtype,
                                                      name="inner1")(conv1)
         stage2 = self._head("out2", inner, 3, 2 * c, train, groups)
-        inner = upsample_nearest2x(inner) + nn.Conv(4 * c, (1, 1), dtype=self.dtype,
+        inner = upsample_nearest2x(inner) + Conv(4 * c, (1, 1), dtype=self.dtype,
                                                      name="inner2")(conv0)
         stage3 = self._head("out3", inner, 3, c, train, groups)
         return stage1, stage2, stage3

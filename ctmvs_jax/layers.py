@@ -71,9 +71,14 @@ def conv(x: jax.Array, kernel: jax.Array, strides: Sequence[int],
     return conv_nd(x, kernel, strides, padding)
 
 
+# PyTorch's default conv init (kaiming_uniform with a=sqrt(5)): U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
+# (Also far cheaper for XLA to compile than Flax's truncated-normal default.)
+torch_default_kernel_init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
+
+
 class Conv(nn.Module):
-    """Drop-in for ``flax.linen.Conv`` (same ``kernel``/``bias`` params and init) that routes
-    through :func:`conv` (the fast 3D path)."""
+    """Drop-in for ``flax.linen.Conv`` (same ``kernel``/``bias`` params) that routes through
+    :func:`conv` (the fast 3D path) and initialises like PyTorch."""
 
     features: int
     kernel_size: Sequence[int]
@@ -81,12 +86,13 @@ class Conv(nn.Module):
     padding: Sequence[tuple[int, int]] | None = None  # default: k // 2 on every side
     use_bias: bool = True
     dtype: Dtype = jnp.float32
+    kernel_init: Any = torch_default_kernel_init
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         ndim = len(self.kernel_size)
         padding = self.padding if self.padding is not None else [(k // 2, k // 2) for k in self.kernel_size]
-        kernel = self.param("kernel", nn.initializers.lecun_normal(),
+        kernel = self.param("kernel", self.kernel_init,
                             tuple(self.kernel_size) + (x.shape[-1], self.features), jnp.float32)
         y = conv(x.astype(self.dtype), kernel.astype(self.dtype), (self.strides,) * ndim, padding)
         if self.use_bias:

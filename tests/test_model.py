@@ -99,3 +99,20 @@ def test_jit_and_grad_through_the_whole_model():
     norms = {jax.tree_util.keystr(p[:2]): float(jnp.abs(g).sum()) for p, g in leaves}
     for prefix in ("feature", "AMT", "DepthNet", "cost_regularization_2"):
         assert any(prefix in k and v > 0 for k, v in norms.items()), prefix
+
+
+def test_bfloat16_compute_keeps_float32_params():
+    config = CTMVSNetConfig(ndepths=(16, 8, 8), dtype="bfloat16")
+    model = CTMVSNet(config)
+    images, proj, dv = _inputs(1, 2, 32, 32)
+    variables = jax.jit(model.init)(jax.random.PRNGKey(0), images, proj, dv)
+    assert all(leaf.dtype == jnp.float32 for leaf in jax.tree_util.tree_leaves(variables))
+    out = jax.jit(model.apply)(variables, images, proj, dv)
+    assert out["stage1"]["prob_volume"].dtype == jnp.float32  # softmax in float32
+    assert out["stage2"]["depth_values"].dtype == jnp.float32  # geometry in float32
+    np.testing.assert_allclose(np.asarray(out["stage3"]["prob_volume"]).sum(1), 1.0, rtol=1e-5)
+    full = CTMVSNet(CTMVSNetConfig(ndepths=(16, 8, 8)))
+    ref = jax.jit(full.apply)(variables, images, proj, dv)
+    # same weights: bfloat16 features stay close to the float32 ones
+    a, b = np.asarray(out["stage1"]["feature_amt"], np.float32), np.asarray(ref["stage1"]["feature_amt"])
+    assert np.abs(a - b).mean() < 0.05 * np.abs(b).mean()

@@ -1,0 +1,192 @@
+"""Benchmark: modulated deformable convolution (DCNv2) variants on the FPN-head sizes.
+
+Prints one JSON object per (size, variant) line: ``size`` ``[B, H, W, C_in, C_out]``,
+``variant``, ``fwd_ms`` and ``fwd_bwd_ms`` (median wall time of ``--repeats`` runs after
+compilation; ``fwd_bwd`` = value and gradient w.r.t. inputs, offsets, mask and kernel),
+``fwd_temp_mb`` / ``fwd_bwd_temp_mb`` (XLA temporary buffer size), ``max_abs_err`` of the forward
+against the reference and the 1-minute load average (the machine may be shared).
+
+Variants (all exact; only the last is ``ctmvs_jax.deform_conv.deform_conv2d``):
+
+* ``reference``: :func:`deform_conv2d_reference` (advanced-index corner gather, einsum) + autodiff.
+* ``batched_sample_first``: one gather of input rows ``[B, H, W, 9, 4, C_in]``, weighted corner
+  sum, one matmul with the ``[9*C_in, C_out]`` kernel; autodiff.
+* ``batched_project_first``: project ``inputs @ kernel[k]`` first, one gather of
+  ``[B, H, W, 9, 4, C_out]`` projected rows, weighted sum; autodiff.
+* ``unrolled36_custom_vjp``: forward = one unrolled sum of the 36 (tap, corner) gathers (one
+  fused loop when it is the jit output, but XLA fuses it into the loss reduction and then
+  materialises every gather); backward = the library's scan backward.
+* ``scan_autodiff``: the library forward (scan over taps) with plain JAX autodiff.
+* ``scan_custom_vjp``: the library forward and hand-written scan backward (``deform_conv2d``).
+
+  python benchmarks/bench_dcn.py [--repeats 5] [--variants a,b] [--no-large]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from ctmvs_jax import deform_conv as dcn  # noqa: E402
+
+SIZES = ((3, 128, 160, 32, 8), (3, 64, 80, 32, 16), (3, 32, 40, 32, 32))
+LARGE_SIZE = (5, 512, 640, 32, 8)  # forward only: full-resolution FPN head, B*N = 5 views
+LARGE_VARIANTS = ("scan_custom_vjp",)  # the batched ones would need 2-8 GB of temporaries
+MAX_OFFSET_PX = 2.5  # offsets uniform in [-2.5, 2.5] px: some samples leave the image
+
+
+def _bilinear_rows_and_weights(offsets, mask, height, width):
+    """Batched corner rows (pixel index) and weights ``[B, H, W, 9, 4]`` incl. validity and mask."""
+    batch = offsets.shape[0]
+    sample_y, sample_x = dcn.tap_sample_coordinates(offsets)
+    y_low, x_low = jnp.floor(sample_y), jnp.floor(sample_x)
+    frac_y, frac_x = sample_y - y_low, sample_x - x_low
+    steps = np.asarray(dcn.CORNERS)
+    corner_y = y_low[..., None] + steps[:, 0]
+    corner_x = x_low[..., None] + steps[:, 1]
+    weight_y = jnp.where(steps[:, 0] == 1, frac_y[..., None], 1.0 - frac_y[..., None])
+    weight_x = jnp.where(steps[:, 1] == 1, frac_x[..., None], 1.0 - frac_x[..., None])
+    inside = (corner_y >= 0) & (corner_y <= height - 1) & (corner_x >= 0) & (corner_x <= width - 1)
+    weights = jnp.where(inside, weight_y * weight_x, 0.0) * mask[..., None]
+    rows = (jnp.clip(corner_y, 0, height - 1).astype(jnp.int32) * width
+            + jnp.clip(corner_x, 0, width - 1).astype(jnp.int32))
+    rows = rows + (jnp.arange(batch, dtype=jnp.int32) * (height * width))[:, None, None, None, None]
+    return rows, weights
+
+
+def batched_sample_first(inputs, offsets, mask, kernel, bias):
+    batch, height, width, in_channels = inputs.shape
+    rows, weights = _bilinear_rows_and_weights(offsets, mask, height, width)
+    corners = jnp.take(inputs.reshape(-1, in_channels), rows, axis=0)  # [B, H, W, 9, 4, C_in]
+    columns = (corners * weights[..., None]).sum(-2)  # [B, H, W, 9, C_in]
+    out = columns.reshape(batch, height, width, -1) @ kernel.reshape(dcn.NUM_TAPS * in_channels, -1)
+    return out + bias
+
+
+def batched_project_first(inputs, offsets, mask, kernel, bias):
+    _, height, width, _ = inputs.shape
+    rows, weights = _bilinear_rows_and_weights(offsets, mask, height, width)
+    table_rows = rows * dcn.NUM_TAPS + jnp.arange(dcn.NUM_TAPS, dtype=jnp.int32)[:, None]
+    corners = jnp.take(dcn.project_taps(inputs, kernel), table_rows, axis=0)  # [B,H,W,9,4,C_out]
+    return (corners * weights[..., None]).sum((-3, -2)) + bias
+
+
+def _sample_args(inputs, offsets, mask, kernel):
+    sample_y, sample_x = dcn.tap_sample_coordinates(offsets)
+    return (dcn.project_taps(inputs, kernel), dcn._tap_major(sample_y), dcn._tap_major(sample_x),
+            dcn._tap_major(mask))
+
+
+@jax.custom_vjp
+def _sample_unrolled36(table, sample_y, sample_x, mask):
+    out = 0.0
+    for tap in range(dcn.NUM_TAPS):
+        for row_step, col_step in dcn.CORNERS:
+            rows, inside, weight = dcn._corner_term(sample_y, sample_x, tap, row_step, col_step)
+            corner_weight = jnp.where(inside, weight * mask[tap], 0.0)
+            out = out + dcn._gather_rows(table, rows) * corner_weight[..., None]
+    return out
+
+
+_sample_unrolled36.defvjp(lambda *args: (_sample_unrolled36(*args), args), dcn._sample_projected_bwd)
+
+
+def unrolled36_custom_vjp(inputs, offsets, mask, kernel, bias):
+    return _sample_unrolled36(*_sample_args(inputs, offsets, mask, kernel)) + bias
+
+
+def scan_autodiff(inputs, offsets, mask, kernel, bias):
+    return dcn._sample_projected.fun(*_sample_args(inputs, offsets, mask, kernel)) + bias
+
+
+VARIANTS = {
+    "reference": dcn.deform_conv2d_reference,
+    "batched_sample_first": batched_sample_first,
+    "batched_project_first": batched_project_first,
+    "unrolled36_custom_vjp": unrolled36_custom_vjp,
+    "scan_autodiff": scan_autodiff,
+    "scan_custom_vjp": dcn.deform_conv2d,
+}
+
+
+def make_inputs(size, seed=0):
+    batch, height, width, in_channels, out_channels = size
+    rng = np.random.default_rng(seed)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    return dict(
+        inputs=f32(rng.standard_normal((batch, height, width, in_channels))),
+        offsets=f32(rng.uniform(-MAX_OFFSET_PX, MAX_OFFSET_PX, (batch, height, width, dcn.OFFSET_CHANNELS))),
+        mask=f32(rng.uniform(0.0, 1.0, (batch, height, width, dcn.NUM_TAPS))),
+        kernel=f32(rng.standard_normal((3, 3, in_channels, out_channels)) / np.sqrt(9 * in_channels)),
+        bias=f32(rng.standard_normal(out_channels) * 0.1),
+        cotangent=f32(rng.standard_normal((batch, height, width, out_channels))),
+    )
+
+
+def median_ms(fn, args, repeats):
+    jax.block_until_ready(fn(*args))  # compile + warm-up
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(times)
+
+
+def temp_mb(jitted, args):
+    analysis = jitted.lower(*args).compile().memory_analysis()
+    return None if analysis is None else round(analysis.temp_size_in_bytes / 2**20, 1)
+
+
+def bench(size, name, repeats, with_grad, reference_out):
+    data = make_inputs(size)
+    variant = VARIANTS[name]
+    args = (data["inputs"], data["offsets"], data["mask"], data["kernel"], data["bias"])
+    forward = jax.jit(variant)
+    out = forward(*args)
+    row = dict(size=list(size), variant=name, fwd_ms=round(median_ms(forward, args, repeats), 2),
+               fwd_bwd_ms=None, fwd_temp_mb=temp_mb(forward, args), fwd_bwd_temp_mb=None,
+               max_abs_err=None if reference_out is None else float(jnp.max(jnp.abs(out - reference_out))))
+    if with_grad:
+        def loss(inputs, offsets, mask, kernel, bias):
+            return jnp.sum(variant(inputs, offsets, mask, kernel, bias) * data["cotangent"])
+        value_and_grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2, 3)))
+        row["fwd_bwd_ms"] = round(median_ms(value_and_grad, args, repeats), 2)
+        row["fwd_bwd_temp_mb"] = temp_mb(value_and_grad, args)
+    row["loadavg_1m"] = os.getloadavg()[0]
+    print(json.dumps(row), flush=True)
+    return out
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--variants", default=",".join(VARIANTS))
+    parser.add_argument("--no-large", action="store_true", help="skip the 5x512x640 forward")
+    args = parser.parse_args()
+    names = args.variants.split(",")
+    for size in SIZES:
+        data = make_inputs(size)
+        reference_out = jax.jit(dcn.deform_conv2d_reference)(
+            data["inputs"], data["offsets"], data["mask"], data["kernel"], data["bias"])
+        for name in names:
+            bench(size, name, args.repeats, True, reference_out)
+    if not args.no_large:
+        for name in names:
+            if name in LARGE_VARIANTS:
+                bench(LARGE_SIZE, name, max(3, args.repeats // 2), False, None)
+
+
+if __name__ == "__main__":
+    main()
