@@ -138,7 +138,8 @@ def deform_conv2d_reference(
 # ----------------------------------------------------------------------------- fast version
 
 
-def _corner_term(sample_y, sample_x, tap, row_step, col_step):
+def _corner_term(sample_y, sample_x, tap, row_step, col_step, table_taps=NUM_TAPS,
+                 table_tap=None):
     """One bilinear corner of one tap, as rows of the projected table.
 
     Args:
@@ -149,7 +150,9 @@ def _corner_term(sample_y, sample_x, tap, row_step, col_step):
     Returns:
       ``(rows, inside, weight)``, each ``[B, H, W]``: the int32 table row ``pixel * 9 + tap`` of
       the corner (clamped into the image), whether the corner lies in the image, and its
-      float32 bilinear weight (ignoring ``inside``).
+      float32 bilinear weight (ignoring ``inside``). With ``table_taps``/``table_tap`` the
+      table holds ``table_taps`` taps per pixel and the corner's row is
+      ``pixel * table_taps + table_tap`` (a table of one kernel row: 3 taps).
     """
     _, batch, height, width = sample_y.shape
     y, x = sample_y[tap], sample_x[tap]
@@ -159,7 +162,8 @@ def _corner_term(sample_y, sample_x, tap, row_step, col_step):
     pixel_row = jnp.clip(corner_y, 0, height - 1).astype(jnp.int32)
     pixel_col = jnp.clip(corner_x, 0, width - 1).astype(jnp.int32)
     pixel_base = (jnp.arange(batch, dtype=jnp.int32) * (height * width))[:, None, None]
-    rows = (pixel_base + pixel_row * width + pixel_col) * NUM_TAPS + tap
+    rows = (pixel_base + pixel_row * width + pixel_col) * table_taps + (
+        tap if table_tap is None else table_tap)
     inside = (corner_y >= 0) & (corner_y <= height - 1) & (corner_x >= 0) & (corner_x <= width - 1)
     weight = (jnp.where(row_step == 1, frac_y, 1.0 - frac_y)
               * jnp.where(col_step == 1, frac_x, 1.0 - frac_x))
@@ -265,6 +269,101 @@ def _sample_projected_bwd(residuals, out_grad):
 _sample_projected.defvjp(_sample_projected_fwd, _sample_projected_bwd)
 
 
+def _row_table(inputs_flat, kernel_rows, kernel_row):
+    """Projections of one kernel row's 3 taps: ``[B*H*W*3, C_out]``, row ``pixel * 3 + kx``."""
+    return jnp.dot(inputs_flat, kernel_rows[kernel_row]).reshape(-1, kernel_rows.shape[-1] // KERNEL_SIZE)
+
+
+def _row_corners(sample_y, sample_x, kernel_row):
+    """``(kernel_col, rows, inside, weight, corner)`` for the 12 (tap, corner) terms of a row."""
+    for kernel_col in range(KERNEL_SIZE):
+        tap = kernel_row * KERNEL_SIZE + kernel_col
+        for corner, (row_step, col_step) in enumerate(CORNERS):
+            rows, inside, weight = _corner_term(sample_y, sample_x, tap, row_step, col_step,
+                                                table_taps=KERNEL_SIZE, table_tap=kernel_col)
+            yield tap, rows, inside, weight, corner
+
+
+@jax.custom_vjp
+def _deform_rows(inputs_flat, kernel_rows, sample_y, sample_x, mask):
+    """Deformable sum with the tap projections formed one kernel row at a time.
+
+    Same result as ``_sample_projected(project_taps(...))`` but the projected table is never
+    held for all 9 taps: each loop step projects its kernel row (``[B*H*W*3, C_out]``, a third
+    of the memory) and gathers its 12 (tap, corner) terms from it.
+
+    Args:
+      inputs_flat: ``[B*H*W, C_in]``.
+      kernel_rows: ``[3, C_in, 3*C_out]``; ``kernel_rows[ky][:, kx*C_out + o] = kernel[ky, kx, :, o]``.
+      sample_y, sample_x, mask: ``[9, B, H, W]`` float32 (tap-major).
+    Returns:
+      ``[B, H, W, C_out]`` float32.
+    """
+    _, batch, height, width = sample_y.shape
+    out_channels = kernel_rows.shape[-1] // KERNEL_SIZE
+
+    def add_kernel_row(out, kernel_row):
+        table = _row_table(inputs_flat, kernel_rows, kernel_row)
+        for tap, rows, inside, weight, _ in _row_corners(sample_y, sample_x, kernel_row):
+            corner_weight = jnp.where(inside, weight * mask[tap], 0.0)
+            out = out + _gather_rows(table, rows).astype(_F32) * corner_weight[..., None]
+        return out, None
+
+    out = jnp.zeros((batch, height, width, out_channels), _F32)
+    out, _ = lax.scan(add_kernel_row, out, jnp.arange(KERNEL_SIZE, dtype=jnp.int32))
+    return out
+
+
+def _deform_rows_fwd(inputs_flat, kernel_rows, sample_y, sample_x, mask):
+    return (_deform_rows(inputs_flat, kernel_rows, sample_y, sample_x, mask),
+            (inputs_flat, kernel_rows, sample_y, sample_x, mask))
+
+
+def _deform_rows_bwd(residuals, out_grad):
+    """As :func:`_sample_projected_bwd`, one kernel row at a time (tables recomputed).
+
+    Two independent scans over the kernel rows: corner dot products (offset and mask
+    gradients) and in-place scatter-adds into the row's table gradient, which is folded into
+    the input and kernel gradients by two matmuls before the next row.
+    """
+    inputs_flat, kernel_rows, sample_y, sample_x, mask = residuals
+    out_grad = out_grad.astype(_F32)
+    kernel_row_ids = jnp.arange(KERNEL_SIZE, dtype=jnp.int32)
+
+    def row_corner_dots(carry, kernel_row):
+        table = _row_table(inputs_flat, kernel_rows, kernel_row)
+        dots = [jnp.where(inside, _dot_last_axis(_gather_rows(table, rows).astype(_F32), out_grad), 0.0)
+                for _, rows, inside, _, _ in _row_corners(sample_y, sample_x, kernel_row)]
+        return carry, jnp.stack(dots).reshape(KERNEL_SIZE, len(CORNERS), *out_grad.shape[:-1])
+
+    def row_scatter(inputs_grad, kernel_row):
+        table_shape = (inputs_flat.shape[0] * KERNEL_SIZE, out_grad.shape[-1])
+        table_grad = jnp.zeros(table_shape, _F32)
+        for tap, rows, inside, weight, _ in _row_corners(sample_y, sample_x, kernel_row):
+            updates = jnp.where(inside, weight * mask[tap], 0.0)[..., None] * out_grad
+            table_grad = _scatter_add_rows(table_grad, rows, updates)
+        table_grad = table_grad.reshape(inputs_flat.shape[0], -1).astype(inputs_flat.dtype)
+        inputs_grad = inputs_grad + jnp.dot(table_grad, kernel_rows[kernel_row].T).astype(_F32)
+        return inputs_grad, jnp.dot(inputs_flat.T, table_grad)
+
+    _, corner_dots = lax.scan(row_corner_dots, (), kernel_row_ids)  # [3, 3, 4, B, H, W]
+    inputs_grad, kernel_rows_grad = lax.scan(
+        row_scatter, jnp.zeros(inputs_flat.shape, _F32), kernel_row_ids)
+    corner_dots = corner_dots.reshape(NUM_TAPS, len(CORNERS), *out_grad.shape[:-1])
+    dot_00, dot_01, dot_10, dot_11 = jnp.moveaxis(corner_dots, 1, 0)  # each [9, B, H, W]
+    frac_y = sample_y - jnp.floor(sample_y)
+    frac_x = sample_x - jnp.floor(sample_x)
+    mask_grad = ((1 - frac_y) * ((1 - frac_x) * dot_00 + frac_x * dot_01)
+                 + frac_y * ((1 - frac_x) * dot_10 + frac_x * dot_11))
+    y_grad = mask * ((1 - frac_x) * (dot_10 - dot_00) + frac_x * (dot_11 - dot_01))
+    x_grad = mask * ((1 - frac_y) * (dot_01 - dot_00) + frac_y * (dot_11 - dot_10))
+    return (inputs_grad.astype(inputs_flat.dtype), kernel_rows_grad.astype(kernel_rows.dtype),
+            y_grad, x_grad, mask_grad)
+
+
+_deform_rows.defvjp(_deform_rows_fwd, _deform_rows_bwd)
+
+
 def project_taps(inputs: jax.Array, kernel: jax.Array) -> jax.Array:
     """The per-tap projections ``inputs @ kernel[k]`` as a row table.
 
@@ -313,8 +412,11 @@ def deform_conv2d(
     """
     _check_shapes(inputs, offsets, mask, kernel)
     sample_y, sample_x = tap_sample_coordinates(offsets)
-    table = project_taps(inputs, kernel)
-    out = _sample_projected(table, _tap_major(sample_y), _tap_major(sample_x), _tap_major(mask))
+    in_channels, out_channels = kernel.shape[2:]
+    kernel_rows = kernel.transpose(0, 2, 1, 3).reshape(KERNEL_SIZE, in_channels,
+                                                       KERNEL_SIZE * out_channels)
+    out = _deform_rows(inputs.reshape(-1, in_channels), kernel_rows.astype(inputs.dtype),
+                       _tap_major(sample_y), _tap_major(sample_x), _tap_major(mask))
     if bias is not None:
         out = out + bias.astype(_F32)
     return out.astype(inputs.dtype)
