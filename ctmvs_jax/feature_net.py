@@ -68,3 +68,13 @@ class FeatureNet(nn.Module):
                                                      name="inner2")(conv0)
         stage3 = self._head("out3", inner, 3, c, train, groups)
         return stage1, stage2, stage3
+
+    def view_step(self, carry, view_images: jax.Array):
+        """Scan body over views for inference: ``view_images [B, H, W, 3]`` -> one view's pyramid.
+
+        Used with ``nn.scan(FeatureNet, methods=["view_step"])`` so that only one view's
+        full-resolution activations are alive at a time (inference only: in training the
+        official per-view BatchNorm statistics need all views in one grouped call).
+        """
+        return carry, self(view_images, False, 1)
+

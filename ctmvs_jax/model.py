@@ -101,10 +101,19 @@ class CTMVSNet(nn.Module):
                                  f"{(batch, views, 2, 4, 4)}, got {proj.shape}")
         bn = dict(bn_decay=cfg.bn_momentum, bn_eps=cfg.bn_eps, axis_name=self.axis_name, dtype=dtype)
 
-        # FeatureNet: views folded view-major into the batch; one BatchNorm group per view.
-        view_major = jnp.swapaxes(images, 0, 1).reshape(views * batch, height, width, 3)
-        pyramid = FeatureNet(cfg.feature_base_channels, name="feature", **bn)(view_major, train, views)
-        pyramid = [jnp.swapaxes(f.reshape(views, batch, *f.shape[1:]), 0, 1) for f in pyramid]
+        view_major = jnp.swapaxes(images, 0, 1)  # [N, B, H, W, 3]
+        if train or self.is_initializing():
+            # Views folded view-major into the batch; one BatchNorm group per view.
+            pyramid = FeatureNet(cfg.feature_base_channels, name="feature", **bn)(
+                view_major.reshape(views * batch, height, width, 3), train, views)
+            pyramid = [f.reshape(views, batch, *f.shape[1:]) for f in pyramid]
+        else:
+            # Inference: one view at a time, so memory does not grow with N.
+            per_view = nn.scan(FeatureNet, variable_broadcast=["params", "batch_stats"],
+                               split_rngs={"params": False}, methods=["view_step"])
+            _, pyramid = per_view(cfg.feature_base_channels, name="feature", **bn).view_step(
+                None, view_major)
+        pyramid = [jnp.swapaxes(f, 0, 1) for f in pyramid]  # [B, N, h, w, C]
         self.sow("intermediates", "features_ori", tuple(pyramid))
         enhanced = AMT(cfg.amt_layers, cfg.amt_patch_sizes, cfg.attention_embed_dim,
                        cfg.attention_heads, cfg.amt_ffn_ratio, cfg.layer_norm_eps, dtype,

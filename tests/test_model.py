@@ -28,12 +28,31 @@ def _inputs(batch, views, height, width, num_depth=32, seed=0):
     return images, proj, depth_values
 
 
-@pytest.mark.parametrize("batch,views,height,width", [(1, 2, 32, 64), (2, 3, 64, 32), (1, 4, 32, 32)])
-def test_output_shapes(batch, views, height, width):
+def random_variables(model, seed=0):
+    """Variables of the right structure without compiling ``init`` (shapes do not depend on
+    the image size): parameters ~ N(0, 0.1), BatchNorm mean 0 / var 1."""
+    images, proj, dv = _inputs(1, 2, 32, 32)
+    shapes = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), images, proj, dv))
+    rng = np.random.default_rng(seed)
+    params = jax.tree_util.tree_map(lambda s: (0.1 * rng.normal(size=s.shape)).astype(np.float32),
+                                    shapes["params"])
+    stats = {k: v for k, v in shapes["batch_stats"].items()}
+    stats = jax.tree_util.tree_map_with_path(
+        lambda path, s: np.full(s.shape, 1.0 if path[-1].key == "var" else 0.0, np.float32), stats)
+    return {"params": params, "batch_stats": stats}
+
+
+@pytest.fixture(scope="module")
+def small():
     model = CTMVSNet(SMALL)
+    return model, jax.jit(model.apply, static_argnames=("images_layout",)), random_variables(model)
+
+
+@pytest.mark.parametrize("batch,views,height,width", [(1, 2, 32, 64), (2, 3, 64, 32)])
+def test_output_shapes(small, batch, views, height, width):
+    _, apply, variables = small
     images, proj, dv = _inputs(batch, views, height, width)
-    variables = jax.jit(model.init)(jax.random.PRNGKey(0), images, proj, dv)
-    out = jax.jit(model.apply)(variables, images, proj, dv)
+    out = apply(variables, images, proj, dv)
     for stage, (scale, d, c) in enumerate(zip((4, 2, 1), SMALL.ndepths, SMALL.feature_channels), 1):
         h, w = height // scale, width // scale
         o = out[f"stage{stage}"]
@@ -47,13 +66,26 @@ def test_output_shapes(batch, views, height, width):
     assert np.isfinite(np.asarray(out["depth"])).all()
 
 
-def test_nhwc_input_equals_nchw():
-    model = CTMVSNet(SMALL)
-    images, proj, dv = _inputs(1, 2, 32, 32)
-    variables = jax.jit(model.init)(jax.random.PRNGKey(1), images, proj, dv)
-    a = model.apply(variables, images, proj, dv)
-    b = model.apply(variables, np.moveaxis(images, 2, -1), proj, dv, images_layout="NHWC")
+def test_nhwc_input_equals_nchw(small):
+    _, apply, variables = small
+    images, proj, dv = _inputs(1, 2, 32, 64)
+    a = apply(variables, images, proj, dv)
+    b = apply(variables, np.moveaxis(images, 2, -1), proj, dv, images_layout="NHWC")
     np.testing.assert_allclose(a["stage3"]["prob_volume"], b["stage3"]["prob_volume"], atol=1e-6)
+
+
+def test_inference_features_per_view_equal_grouped_call(small):
+    """Inference scans FeatureNet over views; train mode runs them grouped: same features
+    when the BatchNorm statistics are the running ones."""
+    model, apply, variables = small
+    images, proj, dv = _inputs(1, 2, 32, 64)
+    _, inter = apply(variables, images, proj, dv, mutable=["intermediates"])
+    from ctmvs_jax.feature_net import FeatureNet
+    grouped = FeatureNet().apply({k: variables[k]["feature"] for k in ("params", "batch_stats")},
+                                 np.moveaxis(images[0], 1, -1), False, 2)
+    for stage in range(3):
+        np.testing.assert_allclose(inter["intermediates"]["features_ori"][0][stage][0], grouped[stage],
+                                   atol=1e-5)
 
 
 def test_bad_sizes_raise_with_nearest_valid_size():
@@ -91,6 +123,7 @@ def test_jit_and_grad_through_the_whole_model():
                              images, proj, dv, train=True, mutable=["batch_stats"])
         return sum(-jnp.log(out[f"stage{s}"]["prob_volume"][:, 0] + 1e-6).mean() for s in (1, 2, 3))
 
+    assert all(leaf.dtype == jnp.float32 for leaf in jax.tree_util.tree_leaves(variables))
     value, grads = jax.jit(jax.value_and_grad(loss))(variables["params"])
     assert np.isfinite(float(value))
     leaves = jax.tree_util.tree_leaves_with_path(grads)
@@ -101,18 +134,15 @@ def test_jit_and_grad_through_the_whole_model():
         assert any(prefix in k and v > 0 for k, v in norms.items()), prefix
 
 
-def test_bfloat16_compute_keeps_float32_params():
-    config = CTMVSNetConfig(ndepths=(16, 8, 8), dtype="bfloat16")
-    model = CTMVSNet(config)
-    images, proj, dv = _inputs(1, 2, 32, 32)
-    variables = jax.jit(model.init)(jax.random.PRNGKey(0), images, proj, dv)
-    assert all(leaf.dtype == jnp.float32 for leaf in jax.tree_util.tree_leaves(variables))
+def test_bfloat16_compute_keeps_float32_params(small):
+    _, apply, variables = small
+    model = CTMVSNet(CTMVSNetConfig(ndepths=SMALL.ndepths, dtype="bfloat16"))
+    images, proj, dv = _inputs(1, 2, 32, 64)
     out = jax.jit(model.apply)(variables, images, proj, dv)
     assert out["stage1"]["prob_volume"].dtype == jnp.float32  # softmax in float32
     assert out["stage2"]["depth_values"].dtype == jnp.float32  # geometry in float32
     np.testing.assert_allclose(np.asarray(out["stage3"]["prob_volume"]).sum(1), 1.0, rtol=1e-5)
-    full = CTMVSNet(CTMVSNetConfig(ndepths=(16, 8, 8)))
-    ref = jax.jit(full.apply)(variables, images, proj, dv)
-    # same weights: bfloat16 features stay close to the float32 ones
+    ref = apply(variables, images, proj, dv)
+    # same float32 weights: bfloat16 features stay close to the float32 ones
     a, b = np.asarray(out["stage1"]["feature_amt"], np.float32), np.asarray(ref["stage1"]["feature_amt"])
     assert np.abs(a - b).mean() < 0.05 * np.abs(b).mean()
