@@ -411,6 +411,7 @@ def deform_conv2d(
       ``[B, H, W, C_out]`` in ``inputs.dtype``.
     """
     _check_shapes(inputs, offsets, mask, kernel)
+    inputs, kernel = jnp.asarray(inputs), jnp.asarray(kernel)  # numpy params outside jit too
     sample_y, sample_x = tap_sample_coordinates(offsets)
     in_channels, out_channels = kernel.shape[2:]
     kernel_rows = kernel.transpose(0, 2, 1, 3).reshape(KERNEL_SIZE, in_channels,

@@ -1,5 +1,7 @@
 """The cascade end to end: shapes for several N/H/W, size errors, jit and grad."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -79,7 +81,8 @@ def test_inference_features_per_view_equal_grouped_call(small):
     when the BatchNorm statistics are the running ones."""
     model, apply, variables = small
     images, proj, dv = _inputs(1, 2, 32, 64)
-    _, inter = apply(variables, images, proj, dv, mutable=["intermediates"])
+    with_intermediates = jax.jit(functools.partial(model.apply, mutable=["intermediates"]))
+    _, inter = with_intermediates(variables, images, proj, dv)
     from ctmvs_jax.feature_net import FeatureNet
     grouped = FeatureNet().apply({k: variables[k]["feature"] for k in ("params", "batch_stats")},
                                  np.moveaxis(images[0], 1, -1), False, 2)
