@@ -136,7 +136,34 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """The optimisation recipe (the paper's / official train.sh values)."""
+    """The optimisation recipe (the paper's / official train.sh values) and the loop's settings.
+
+    Attributes:
+      epochs: training epochs; lr: base learning rate.
+      lr_milestones / lr_gamma: multiply the rate by ``lr_gamma`` from the first iteration of each
+        milestone epoch (official ``--lrepochs 6,8,12:2``).
+      warmup_iters / warmup_factor: linear warm-up from ``lr * warmup_factor`` over that many
+        iterations (official ``WarmupMultiStepLR``).
+      weight_decay: coupled L2 decay (``torch.optim.Adam(weight_decay=...)``, not AdamW).
+      adam_b1 / adam_b2: Adam betas.
+      batch_size: samples per device; global_batch_size: if set, the samples per step over all
+        devices (must divide over them) instead.
+      seed: initialisation, shuffling and RNG seed.
+      ce_weight / fm_weight: the paper's lambda_1 = 2 and lambda_2 = 1.2 (0 disables FM).
+      fm_clamp: ``(upsilon_1, upsilon_2)``: the paper's (0.6, 1.7); the official code uses
+        (1.2, 3.5). fm_eps: the ratio's epsilon.
+      stage_weights: per-stage weights of the loss (official ``dlossw`` 1, 1, 1).
+      log_every / image_every: TensorBoard scalars / images every that many iterations.
+      checkpoint_every: also checkpoint every that many iterations (0: only at epoch ends).
+      keep_checkpoints: how many of the latest checkpoints to keep (plus the best by validation).
+      validate_every: validate every that many epochs (and after the last).
+      validate_at_start: also validate the initial weights (iteration 0).
+      max_val_batches: validate on at most that many batches (None: the whole split).
+      max_steps: stop after that many iterations (None: ``epochs`` epochs).
+      init_from: start from these weights (our checkpoint folder, an official ``.ckpt`` or a
+        state_dict ``.npz``) with a fresh optimiser, e.g. BlendedMVS fine-tuning from DTU.
+      output_dir: default run folder.
+    """
 
     epochs: int = 16
     lr: float = 1e-3
@@ -148,15 +175,22 @@ class TrainConfig:
     adam_b1: float = 0.9
     adam_b2: float = 0.999
     batch_size: int = 1  # per device
+    global_batch_size: int | None = None
     seed: int = 0
     ce_weight: float = 2.0
     fm_weight: float = 1.2
     fm_clamp: tuple[float, float] = (0.6, 1.7)
+    fm_eps: float = 1e-8
     stage_weights: tuple[float, ...] = (1.0, 1.0, 1.0)
     log_every: int = 20
     image_every: int = 200
+    checkpoint_every: int = 0
     keep_checkpoints: int = 3
+    validate_every: int = 1
+    validate_at_start: bool = False
+    max_val_batches: int | None = None
     max_steps: int | None = None
+    init_from: str | None = None
     output_dir: str = "runs/ctmvsnet"
 
 

@@ -112,7 +112,7 @@ def _inside(x: jax.Array, y: jax.Array, height: int, width: int) -> jax.Array:
     return (x >= 0) & (x <= width - 1) & (y >= 0) & (y <= height - 1)
 
 
-def _round_trip(depth_pred, ref_proj, src_proj, src_depth, src_mask):
+def reproject_through_source(depth_pred, ref_proj, src_proj, src_depth, src_mask):
     """Reference pixel ``p`` -> ``p'_i`` (with the predicted depth) -> ``p''`` (with the source GT).
 
     Args:
@@ -178,7 +178,8 @@ def feature_metric_weight(depth_pred: jax.Array, feature_ori: jax.Array, feature
     log_lo, log_hi = jnp.log(clamp[0]), jnp.log(clamp[1])
 
     def one_view(src_proj, src_depth, src_mask):
-        x_back, y_back, valid = _round_trip(depth_pred, ref_proj, src_proj, src_depth, src_mask)
+        x_back, y_back, valid = reproject_through_source(depth_pred, ref_proj, src_proj, src_depth,
+                                                        src_mask)
         x_back, y_back = jax.lax.stop_gradient(x_back), jax.lax.stop_gradient(y_back)
         diff_ori = jnp.abs(bilinear_sample(feature_ori, x_back, y_back) - feature_ori)
         diff_amt = jnp.abs(bilinear_sample(feature_amt, x_back, y_back) - feature_amt)
