@@ -21,6 +21,7 @@ Overrides: ``model.<field>=value`` and ``data.<field>=value`` (``ctmvs_jax.confi
 ``fusion.<field>=value`` (``ctmvs_jax.fusion.FusionConfig``), e.g. ``fusion.conf_threshold=0.1``.
 
 Without ``--checkpoint`` the weights are RANDOM (loudly warned): only for smoke tests / timing.
+``--demo`` uses the checkpoint that ships in the package (``ctmvs_jax.demo.DEMO_CHECKPOINT``).
 """
 
 from __future__ import annotations
@@ -73,7 +74,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the random weights (no checkpoint)")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bars")
     p.add_argument("--demo", action="store_true",
-                   help="generate a synthetic scene into --out and evaluate it (see run_demo)")
+                   help="generate a synthetic scene into --out and evaluate it with the shipped "
+                        "checkpoint and, for comparison, untrained (ctmvs_jax.demo)")
+    p.add_argument("--no-compare", action="store_true",
+                   help="--demo: skip the untrained comparison run")
     return p
 
 
@@ -178,33 +182,20 @@ def evaluate(args) -> dict:
 
 def make_demo_data(root: Path, seed: int = 1, height: int = 128, width: int = 160,
                    num_views: int = 7) -> Path:
-    """A synthetic scene in the DTU-eval layout under ``root`` (``scan{seed}``, GT cloud in
-    ``Points/stl``) plus its GT depth maps ``scan{seed}/depth_gt/{vid:08}.pfm``."""
-    import numpy as np
+    """A synthetic scene in the DTU-eval layout (see :func:`ctmvs_jax.demo.make_demo_scene`)."""
+    from ctmvs_jax.demo import make_demo_scene
 
-    from ctmvs_jax.data import synthetic
-    from ctmvs_jax.inference import write_pfm_atomic
-
-    scene = synthetic.generate_scene(seed, height=height, width=width, num_views=num_views)
-    synthetic.write_dtu_eval_layout(root, [scene])
-    for view in range(scene.num_views):
-        write_pfm_atomic(root / scene.name / "depth_gt" / f"{view:08d}.pfm",
-                         np.where(scene.masks[view], scene.depths[view], 0.0))
-    return root
+    return make_demo_scene(root, seed, height, width, num_views)
 
 
 def run_demo(out_dir: Path, checkpoint: Path | None = None, overrides: list[str] | None = None,
-             progress: bool = True) -> dict:
-    """Hook for ``--demo``: generate a synthetic scene into ``out_dir/data`` and evaluate it
-    (``synthetic`` preset, normal fusion, DTU-style metrics against the generated GT) into
-    ``out_dir``. Without ``checkpoint`` the weights are random (warned)."""
-    out_dir = Path(out_dir)
-    data = make_demo_data(out_dir / "data")
-    args = build_parser().parse_intermixed_args(["--preset", "synthetic", "--data", str(data),
-                                      "--out", str(out_dir), *(overrides or [])])
-    args.checkpoint = checkpoint
-    args.no_progress = not progress
-    return evaluate(args)
+             progress: bool = True, compare_untrained: bool = True) -> dict:
+    """Hook for ``--demo`` (:func:`ctmvs_jax.demo.run_demo`): a generated scene evaluated with
+    the shipped checkpoint (or ``checkpoint``), and with the same network untrained."""
+    from ctmvs_jax.demo import run_demo as demo
+
+    return demo(out_dir, checkpoint, overrides, compare_untrained=compare_untrained,
+                progress=progress)
 
 
 def _report(summary: dict) -> None:
@@ -222,6 +213,11 @@ def _report(summary: dict) -> None:
         print(" | ".join(parts))
     for name, paths in summary.get("metrics_files", {}).items():
         print(f"{name}: {', '.join(paths)}")
+    if "comparison" in summary:
+        print(f"{'metric':<30} {'trained':>12} {'untrained':>12}")
+        for label, values in summary["comparison"].items():
+            cells = ["n/a" if v is None else f"{v:.4g}" for v in values.values()]
+            print(f"{label:<30} {cells[0]:>12} {cells[1]:>12}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -233,7 +229,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.demo:
             summary = run_demo(args.out or Path("outputs/demo"), args.checkpoint, args.overrides,
-                               progress=not args.no_progress)
+                               progress=not args.no_progress,
+                               compare_untrained=not args.no_compare)
         else:
             summary = evaluate(args)
     except (FileNotFoundError, ImportError, ValueError) as err:

@@ -210,7 +210,8 @@ def get_preset(name: str) -> Config:
     - ``dtu``: train N=5 at 512x640, 192 planes, interval x1.06; eval N=5 at most 864x1152.
     - ``blendedmvs``: fine-tune N=4 at 576x768, lr 2e-4, x0.5 after epochs 6, 10, 14.
     - ``tnt``: N=10, interval x1.0, full resolution (long side 1920).
-    - ``synthetic``: a CPU-sized setting for the generated scenes of :mod:`ctmvs_jax.data.synthetic`.
+    - ``synthetic``: a CPU-sized setting for the generated scenes of :mod:`ctmvs_jax.data.synthetic`
+      (N=3 at 128x160, 192 planes; a few hundred iterations).
     """
     model = CTMVSNetConfig()
     if name == "dtu":
@@ -231,7 +232,11 @@ def get_preset(name: str) -> Config:
             name, model,
             DataConfig(dataset="dtu", num_views=3, height=128, width=160, max_h=128, max_w=160,
                        num_workers=2, prefetch=2),
-            TrainConfig(epochs=4, warmup_iters=20, lr_milestones=(3,), log_every=5, image_every=50))
+            # ~340 iterations on `train.py --generate-synthetic` data (2 training scans x 8 views x
+            # 7 lights = 112 samples per epoch), validated on 20 samples of the third scan.
+            TrainConfig(epochs=3, warmup_iters=50, lr_milestones=(2,), log_every=10,
+                        image_every=50, checkpoint_every=100, validate_at_start=True,
+                        max_val_batches=20, output_dir="runs/synthetic"))
     raise ValueError(f"unknown preset {name!r}: expected one of dtu, blendedmvs, tnt, synthetic")
 
 

@@ -197,7 +197,8 @@ def feature_metric_weight(depth_pred: jax.Array, feature_ori: jax.Array, feature
 def feature_metric_loss(depth_pred: jax.Array, depth_gt: jax.Array, mask: jax.Array,
                         feature_ori: jax.Array, feature_amt: jax.Array, src_depths: jax.Array,
                         src_masks: jax.Array, proj_matrices: jax.Array,
-                        clamp: tuple[float, float] = PAPER_FM_CLAMP, eps: float = FM_EPS) -> jax.Array:
+                        clamp: tuple[float, float] = PAPER_FM_CLAMP,
+                        eps: float = FM_EPS) -> jax.Array:
     """The FM loss of one stage: the ``Upsilon``-weighted smooth-L1 of the depth error.
 
     ``mean_B( sum_p(m * Upsilon * smooth_l1(D - D_gt)) / (sum_p(m) + 1e-6) )`` with ``m`` the
@@ -311,7 +312,8 @@ def depth_metrics(depth: jax.Array, depth_gt: jax.Array, mask: jax.Array,
 
 
 def batch_depth_metrics(depth: jax.Array, depth_gt: jax.Array, mask: jax.Array,
-                        thresholds: tuple[float, ...] = DEPTH_THRESHOLDS_MM) -> dict[str, jax.Array]:
+                        thresholds: tuple[float, ...] = DEPTH_THRESHOLDS_MM
+                        ) -> dict[str, jax.Array]:
     """:func:`depth_metrics` reduced over a batch: per-image means averaged over the images, and
     ``epe`` = all valid pixels' mean absolute error (scalars)."""
     per_image = depth_metrics(depth, depth_gt, mask, thresholds)

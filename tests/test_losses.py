@@ -4,7 +4,6 @@ per-sample independence and gradients, the cascade's weighting, depth metrics.""
 import math
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

@@ -1,0 +1,175 @@
+"""Training benchmark: steps per second and peak memory of the library's pmapped train step.
+
+The full step (train-mode forward with synchronised BatchNorm, CE + FM losses on the three
+stages, backward, pmean, Adam) on one device with batch 1, on random images with a plausible
+camera rig. One JSON object per line, e.g.::
+
+    {"bench": "train_step", "config": "3-128-160", "views": 3, "height": 128, "width": 160,
+     "remat": false, "dtype": "float32", "median_s": ..., "steps_per_s": ..., "compile_s": ...,
+     "peak_memory_gb": ..., "memory_kind": "process_peak_rss", "device": "cpu", ...}
+
+Each configuration runs in two subprocesses sharing a persistent compilation cache: the first
+compiles (``compile_s``, ``compile_peak_rss_gb``), the second loads the compiled step from the
+cache and trains, so its peak memory is the training's own (process peak RSS on CPU, including
+the JAX runtime, the model and the optimiser state; ``peak_bytes_in_use`` on accelerators). Times
+are after compilation, median of ``--repeats`` steps. ``--loss ce`` drops the FM loss (the
+official timing's loss: CE on the three stages). Usage::
+
+    python benchmarks/bench_train.py                    # 3-128-160, 5-512-640 with / without remat
+    python benchmarks/bench_train.py --only 5-256-320 --repeats 2 --loss ce
+    python benchmarks/bench_train.py --only 5-512-640 --remat --dtype bfloat16
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+
+CONFIGS = {
+    "3-128-160": (3, 128, 160),
+    "5-256-320": (5, 256, 320),
+    "5-512-640": (5, 512, 640),
+}
+DEFAULT_RUNS = (("3-128-160", False), ("5-512-640", False), ("5-512-640", True))
+NUM_DEPTH = 192
+DEPTH_MIN, DEPTH_INTERVAL = 425.0, 2.65  # DTU's sweep with interval scale 1.06
+SCENE_DEPTH = 650.0
+
+
+def synthetic_batch(views: int, height: int, width: int) -> dict:
+    """A batch of one sample (leading device axis of 1) with a ring of cameras looking at a
+    fronto-parallel plane: images, per-stage matrices, GT and source GT for the FM loss."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    sample = {"images": rng.uniform(size=(1, views, 3, height, width)).astype(np.float32),
+              "proj_matrices": {}, "depth": {}, "mask": {}, "src_depths": {}, "src_masks": {}}
+    for stage, scale in (("stage1", 4), ("stage2", 2), ("stage3", 1)):
+        m = np.zeros((1, views, 2, 4, 4), np.float32)
+        for v in range(views):
+            angle = 0.05 * v
+            m[0, v, 0, :3, :3] = [[np.cos(angle), 0, np.sin(angle)], [0, 1, 0],
+                                  [-np.sin(angle), 0, np.cos(angle)]]
+            m[0, v, 0, :3, 3] = [-30.0 * v, 0.0, 0.0]
+            m[0, v, 0, 3, 3] = 1
+            f = 1.2 * width / scale
+            m[0, v, 1, :3, :3] = [[f, 0, width / scale / 2], [0, f, height / scale / 2], [0, 0, 1]]
+            m[0, v, 1, 3, 3] = 1
+        sample["proj_matrices"][stage] = m
+        h, w = height // scale, width // scale
+        sample["depth"][stage] = np.full((1, h, w), SCENE_DEPTH, np.float32)
+        sample["mask"][stage] = np.ones((1, h, w), np.float32)
+        sample["src_depths"][stage] = np.full((1, views - 1, h, w), SCENE_DEPTH, np.float32)
+        sample["src_masks"][stage] = np.ones((1, views - 1, h, w), np.float32)
+    sample["depth_values"] = (DEPTH_MIN + DEPTH_INTERVAL * np.arange(NUM_DEPTH, dtype=np.float32))[None]
+    sample["valid"] = np.ones((1,), bool)
+    return {k: add_device_axis(v) for k, v in sample.items()}
+
+
+def add_device_axis(value):
+    import numpy as np
+
+    if isinstance(value, dict):
+        return {k: add_device_axis(v) for k, v in value.items()}
+    return np.asarray(value)[None]
+
+
+def peak_memory_gb(device) -> float:
+    stats = device.memory_stats() if hasattr(device, "memory_stats") else None
+    if stats and "peak_bytes_in_use" in stats:
+        return stats["peak_bytes_in_use"] / 1e9
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # KiB -> GB
+
+
+def run_one(name: str, repeats: int, remat: bool, dtype: str, loss: str, cache: str) -> dict:
+    import jax
+    import numpy as np
+
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    from ctmvs_jax import train as T
+    from ctmvs_jax.config import CTMVSNetConfig, TrainConfig
+    from ctmvs_jax.model import CTMVSNet
+
+    views, height, width = CONFIGS[name]
+    config = CTMVSNetConfig(remat_cost_regularizer=remat, dtype=dtype)
+    train_config = TrainConfig(fm_weight=0.0 if loss == "ce" else TrainConfig().fm_weight)
+    batch = synthetic_batch(views, height, width)
+    host = jax.tree.map(lambda x: x[0], batch)
+    inputs = (host["images"], host["proj_matrices"], host["depth_values"])
+    model = CTMVSNet(config)
+    variables = T.init_variables(model, *inputs)
+    frozen = T.unused_parameters(model, variables, *inputs)
+    steps = T.build_step_functions(config, train_config, 1000, frozen)
+    state = T.replicate(T.create_train_state(variables, steps.tx))
+    del variables
+    start = time.perf_counter()
+    state, metrics, _ = steps.train_step(state, batch)
+    jax.block_until_ready(metrics)
+    compile_s = time.perf_counter() - start
+    runs = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        state, metrics, _ = steps.train_step(state, batch)
+        jax.block_until_ready(metrics)
+        runs.append(time.perf_counter() - start)
+    device = jax.devices()[0]
+    median = float(np.median(runs))
+    return {"bench": "train_step", "config": name, "views": views, "height": height,
+            "width": width, "remat": remat, "dtype": dtype, "loss": loss, "median_s": median,
+            "steps_per_s": 1.0 / median, "runs_s": runs, "compile_s": compile_s,
+            "loss_value": float(metrics["loss/total"][0]), "finite": bool(metrics["finite"][0]),
+            "peak_memory_gb": peak_memory_gb(device),
+            "memory_kind": "peak_bytes_in_use" if device.platform != "cpu" else "process_peak_rss",
+            "device": device.platform, "device_kind": device.device_kind, "jax": jax.__version__}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--only", choices=sorted(CONFIGS), action="append")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--remat", action="store_true", help="rematerialise the 3D U-Nets")
+    parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    parser.add_argument("--loss", default="full", choices=["full", "ce"],
+                        help="full: CE + FM (the paper); ce: CE only (the official timing)")
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--cache", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker:
+        print(json.dumps(run_one(args.only[0], args.repeats, args.remat, args.dtype, args.loss,
+                                 args.cache)), flush=True)
+        return
+    runs = [(name, args.remat) for name in args.only] if args.only else DEFAULT_RUNS
+    for name, remat in runs:
+        with tempfile.TemporaryDirectory(prefix="bench_train_cache_") as cache:
+            results = []
+            for repeats in (0, args.repeats):  # compile (and fill the cache), then train
+                cmd = [sys.executable, __file__, "--worker", "--only", name, "--repeats",
+                       str(max(repeats, 1)), "--dtype", args.dtype, "--loss", args.loss,
+                       "--cache", cache] + (["--remat"] if remat else [])
+                result = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ))
+                line = result.stdout.strip().splitlines()[-1] if result.stdout.strip() else ""
+                if result.returncode != 0 or not line.startswith("{"):
+                    results = None
+                    print(json.dumps({"config": name, "remat": remat,
+                                      "error": result.stderr.strip()[-2000:]}), flush=True)
+                    break
+                results.append(json.loads(line))
+            if results:
+                compiled, trained = results
+                trained.update(compile_s=compiled["compile_s"],
+                               compile_peak_rss_gb=compiled["peak_memory_gb"],
+                               cached_load_s=trained["compile_s"])
+                print(json.dumps(trained), flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,172 @@
+"""The out-of-the-box demo: a generated scene, the shipped checkpoint, fusion, metrics, pictures.
+
+``python eval.py --demo`` calls :func:`run_demo`. The pieces are usable on their own (the
+quickstart notebook does):
+
+- :data:`DEMO_CHECKPOINT`: the weights that ship in the package, an official-name state_dict
+  ``.npz`` of the full CT-MVSNet trained by this project's ``train.py`` on synthetic scenes
+  (``python train.py --preset synthetic ...``; the README records the command, steps, time and
+  validation error). :func:`demo_checkpoint` returns its path or says how to make it.
+- :func:`make_demo_scene`: a synthetic scene in the DTU-eval layout with GT depth maps and the
+  GT cloud, from a seed that the training scenes never use.
+- :func:`export_checkpoint`: a ``train.py`` run folder -> the shipped ``.npz``.
+- :func:`run_demo`: evaluate the scene with the shipped weights and, for comparison, with the same
+  network untrained; writes ``demo_comparison.{json,md}``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+DEMO_CHECKPOINT = Path(__file__).resolve().parent / "assets" / "ctmvsnet_synthetic.npz"
+# The demo scene's seed; train.py's generated training / validation scenes use seeds 101...
+DEMO_SEED = 1
+DEMO_HEIGHT, DEMO_WIDTH, DEMO_VIEWS = 128, 160, 7
+# Metrics shown side by side (key in the eval summary record -> label).
+COMPARED = (("depth_metrics", "abs_err", "depth abs error (mm)"),
+            ("depth_metrics", "abs_err_median", "depth median abs error (mm)"),
+            ("depth_metrics", "within_2", "depth within 2 mm (%)"),
+            ("depth_metrics", "within_4", "depth within 4 mm (%)"),
+            ("depth_metrics", "within_8", "depth within 8 mm (%)"),
+            ("metrics", "accuracy", "cloud accuracy (mm)"),
+            ("metrics", "completeness", "cloud completeness (mm)"),
+            ("metrics", "overall", "cloud overall (mm)"),
+            ("fusion", "total_points", "fused points"))
+
+__all__ = ["DEMO_CHECKPOINT", "DEMO_SEED", "demo_checkpoint", "make_demo_scene",
+           "export_checkpoint", "compare_runs", "run_demo"]
+
+
+def demo_checkpoint() -> Path:
+    """The shipped checkpoint's path; ``FileNotFoundError`` saying how to rebuild it if absent."""
+    if not DEMO_CHECKPOINT.is_file():
+        raise FileNotFoundError(
+            f"the shipped demo checkpoint {DEMO_CHECKPOINT} is missing (a partial checkout?). "
+            f"Rebuild it: python train.py --preset synthetic --data runs/synthetic_data "
+            f"--generate-synthetic --workdir runs/demo_train && python -m ctmvs_jax.demo "
+            f"export runs/demo_train/checkpoints")
+    return DEMO_CHECKPOINT
+
+
+def make_demo_scene(root: str | os.PathLike, seed: int = DEMO_SEED, height: int = DEMO_HEIGHT,
+                    width: int = DEMO_WIDTH, num_views: int = DEMO_VIEWS) -> Path:
+    """A synthetic scene in the DTU-eval layout under ``root`` (``scan{seed}``, GT cloud in
+    ``Points/stl``) plus its GT depth maps ``scan{seed}/depth_gt/{vid:08}.pfm``. Returns ``root``."""
+    from ctmvs_jax.data import synthetic
+    from ctmvs_jax.inference import write_pfm_atomic
+
+    root = Path(root)
+    scene = synthetic.generate_scene(seed, height=height, width=width, num_views=num_views)
+    synthetic.write_dtu_eval_layout(root, [scene])
+    for view in range(scene.num_views):
+        write_pfm_atomic(root / scene.name / "depth_gt" / f"{view:08d}.pfm",
+                         np.where(scene.masks[view], scene.depths[view], 0.0))
+    return root
+
+
+def export_checkpoint(checkpoint: str | os.PathLike, out: str | os.PathLike = DEMO_CHECKPOINT,
+                      model_config=None) -> Path:
+    """Write the variables of a ``train.py`` checkpoint (a run's ``checkpoints`` folder = its
+    latest step, or one ``<step>`` folder) as an official-name state_dict ``.npz`` (atomic)."""
+    from ctmvs_jax import inference
+    from ctmvs_jax.config import get_preset
+
+    model_config = model_config or get_preset("synthetic").model
+    variables = inference.load_variables(checkpoint, model_config)
+    inference.save_variables_npz(out, variables)
+    return Path(out)
+
+
+def _pick(record: Mapping, section: str, key: str):
+    value = record.get(section, {}).get(key)
+    return None if value is None else float(value)
+
+
+def compare_runs(trained: Mapping, untrained: Mapping, scan: str) -> dict[str, dict]:
+    """``{label: {"trained", "untrained"}}`` of :data:`COMPARED` from two eval summaries."""
+    rows = {}
+    for section, key, label in COMPARED:
+        rows[label] = {"trained": _pick(trained["per_scan"][scan], section, key),
+                       "untrained": _pick(untrained["per_scan"][scan], section, key)}
+    return rows
+
+
+def _comparison_markdown(rows: Mapping[str, Mapping], scan: str) -> str:
+    lines = [f"# Demo on {scan}: shipped checkpoint vs the same network untrained", "",
+             "| metric | trained | untrained |", "|---|---:|---:|"]
+
+    def cell(value):
+        return "n/a" if value is None else f"{value:.4g}"
+
+    for label, values in rows.items():
+        lines.append(f"| {label} | {cell(values['trained'])} | {cell(values['untrained'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def run_demo(out_dir: str | os.PathLike, checkpoint: str | os.PathLike | None = None,
+             overrides: list[str] | None = None, *, compare_untrained: bool = True,
+             progress: bool = True, fusion: str = "normal") -> dict:
+    """Generate the demo scene into ``out_dir/data`` and evaluate it into ``out_dir``.
+
+    ``synthetic`` preset, ``fusion`` fusion, depth metrics against the GT depth maps and
+    DTU-style cloud metrics against the GT cloud. ``checkpoint`` defaults to the shipped one.
+    With ``compare_untrained`` the same network with fresh (untrained) weights is evaluated into
+    ``out_dir/untrained`` and ``out_dir/demo_comparison.{json,md}`` put both side by side.
+
+    Returns:
+      the trained run's eval summary, with ``"comparison"`` added when compared.
+    """
+    from ctmvs_jax import inference
+    from ctmvs_jax.config import apply_overrides, get_preset
+    from ctmvs_jax.fusion import FusionConfig
+    from ctmvs_jax.metrics import atomic_write_bytes
+
+    out_dir = Path(out_dir)
+    data = make_demo_scene(out_dir / "data")
+    config = apply_overrides(get_preset("synthetic"), list(overrides or []))
+    config = dataclasses.replace(config, data=dataclasses.replace(config.data, root=str(data)))
+    fusion_config = FusionConfig.dtu(fusion)
+    checkpoint = Path(checkpoint) if checkpoint is not None else demo_checkpoint()
+    scan = f"scan{DEMO_SEED}"
+
+    def evaluate(variables, folder: Path, label: str) -> dict:
+        return inference.run_evaluation(
+            config, folder, variables=variables, fusion_config=fusion_config, scans=[scan],
+            progress=progress, extra_summary={"weights": label})
+
+    summary = evaluate(inference.load_variables(checkpoint, config.model), out_dir,
+                       str(checkpoint))
+    if not compare_untrained:
+        return summary
+    untrained = evaluate(inference.random_variables(config.model, seed=config.train.seed),
+                         out_dir / "untrained", "untrained (PyTorch-default initialisation)")
+    rows = compare_runs(summary, untrained, scan)
+    atomic_write_bytes(out_dir / "demo_comparison.json", json.dumps(rows, indent=2).encode())
+    atomic_write_bytes(out_dir / "demo_comparison.md", _comparison_markdown(rows, scan).encode())
+    summary["comparison"] = rows
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m ctmvs_jax.demo",
+                                     description="Export a train.py checkpoint as the demo weights.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    export = sub.add_parser("export", help="train.py checkpoint folder -> state_dict .npz")
+    export.add_argument("checkpoint", type=Path)
+    export.add_argument("--out", type=Path, default=DEMO_CHECKPOINT)
+    args = parser.parse_args(argv)
+    path = export_checkpoint(args.checkpoint, args.out)
+    print(f"wrote {path} ({path.stat().st_size / 2**20:.1f} MiB)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,388 @@
+"""Training: the schedule, the optimiser (coupled decay, frozen dead branches), the pmapped step
+(2 devices == 1 device on the concatenated batch, in one subprocess), non-finite steps, a
+synthetic run that learns, exact resume, corrupt and mismatched checkpoints, the CLI's errors.
+
+One tiny model (ndepths 16/8/8) at 64x64, N=2, 2 samples per device: every in-process run shares
+one compiled train step and one eval step (``build_step_functions`` caches them).
+"""
+
+import bisect
+import dataclasses
+import logging
+import os
+import pickle
+import shutil
+import struct
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from flax.traverse_util import flatten_dict, unflatten_dict
+
+from conftest import REPO_ROOT
+from ctmvs_jax import train as T
+from ctmvs_jax.config import Config, CTMVSNetConfig, DataConfig, TrainConfig, get_preset
+from ctmvs_jax.data import layouts, synthetic
+
+TINY = CTMVSNetConfig(ndepths=(16, 8, 8))
+SIZE, VIEWS, PER_DEVICE = 64, 2, 2
+STEPS_FULL, STEPS_CUT = 6, 3
+LEARNING_EPOCHS = 2
+DEAD_BRANCHES = {(f"cost_regularization_{s}", branch, *leaf)
+                 for s, branch in ((0, "conv0_12"), (1, "conv0_0"), (2, "conv0_0"))
+                 for leaf in (("conv", "kernel"), ("bn", "scale"), ("bn", "bias"))}
+
+
+def make_config(root, **train) -> Config:
+    """The test run: fields that shape the optimiser are the same for every run (one compile)."""
+    data = DataConfig(dataset="dtu", root=str(root), train_list=str(root / "train.txt"),
+                      val_list=str(root / "val.txt"), num_views=VIEWS, height=SIZE, width=SIZE,
+                      num_workers=1, prefetch=2)
+    base = TrainConfig(batch_size=PER_DEVICE, lr=1e-3, warmup_iters=5, lr_milestones=(100,),
+                       epochs=LEARNING_EPOCHS, log_every=2, image_every=4, max_val_batches=4)
+    return Config("test", TINY, data, dataclasses.replace(base, **train))
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory):
+    scenes = synthetic.generate_scenes(2, seed=20, height=SIZE, width=SIZE, num_views=5)
+    return layouts.write_dtu_train_layout(tmp_path_factory.mktemp("dtu_train"), scenes)
+
+
+@pytest.fixture(scope="module")
+def setup(data_root):
+    return T.setup_training(make_config(data_root))
+
+
+@pytest.fixture(scope="module")
+def first_batch(setup):
+    setup.train_pipe.restore({"epoch": 0, "step": 0})
+    batch = T._device_batch(next(iter(setup.train_pipe)))
+    setup.train_pipe.restore({"epoch": 0, "step": 0})
+    return batch
+
+
+# ------------------------------------------------------------------------------ schedule, optimiser
+
+def official_lr(step, config: TrainConfig, steps_per_epoch: int) -> float:
+    """The official WarmupMultiStepLR.get_lr (utils.py), in plain Python."""
+    milestones = [m * steps_per_epoch for m in config.lr_milestones]
+    factor = 1.0
+    if step < config.warmup_iters:
+        alpha = step / config.warmup_iters
+        factor = config.warmup_factor * (1 - alpha) + alpha
+    return config.lr * factor * config.lr_gamma ** bisect.bisect_right(milestones, step)
+
+
+@pytest.mark.parametrize("preset", ["dtu", "blendedmvs"])
+def test_schedule_follows_the_official_warmup_multistep(preset):
+    config = get_preset(preset).train
+    spe = 1000
+    schedule = T.learning_rate_schedule(config, spe)
+    steps = [0, 1, 250, 499, 500, 501, 5999, 6000, 7999, 8000, 9999, 10000, 11999, 12000, 13999,
+             14000, 15999]
+    for step in steps:
+        np.testing.assert_allclose(float(schedule(step)), official_lr(step, config, spe), rtol=1e-6,
+                                   err_msg=f"{preset} step {step}")
+    np.testing.assert_allclose(float(schedule(0)), 1e-3 / 3 if preset == "dtu" else 2e-4 / 3, rtol=1e-6)
+    assert float(schedule(13000)) == pytest.approx(config.lr * (0.125 if preset == "dtu" else 0.25))
+
+
+def test_adam_has_coupled_decay_and_frozen_leaves_do_not_move():
+    config = TrainConfig(warmup_iters=0)
+    params = {"w": jnp.array([1.0, -2.0, 3e-1]), "dead": {"kernel": jnp.array([5.0, -5.0])}}
+    grads = {"w": jnp.array([1e-5, -2.0, 0.0]), "dead": {"kernel": jnp.zeros(2)}}
+    tx = T.make_optimizer(config, 10, frozen={("dead", "kernel")})
+    state = tx.init(params)
+    updates, _ = tx.update(grads, state, params)
+    new = optax.apply_updates(params, updates)
+    # torch step 1: g_eff = g + wd * p; p -= lr * g_eff / (|g_eff| + eps)
+    g_eff = np.asarray(grads["w"]) + 1e-4 * np.asarray(params["w"])
+    expected = np.asarray(params["w"]) - 1e-3 * g_eff / (np.abs(g_eff) + 1e-8)
+    np.testing.assert_allclose(new["w"], expected, rtol=1e-6)
+    np.testing.assert_array_equal(new["dead"]["kernel"], params["dead"]["kernel"])
+    assert not any(np.shape(x) == (2,) for x in jax.tree.leaves(state))  # no Adam state for it
+
+
+def test_dead_branches_are_found_from_the_model_structure(setup):
+    assert setup.frozen == DEAD_BRANCHES
+
+
+def test_batch_size_must_divide_over_the_devices():
+    config = TrainConfig(global_batch_size=3)
+    with pytest.raises(T.BatchSizeError, match=r"global_batch_size=3 does not divide over the 2 devices"):
+        T.per_device_batch_size(config, device_count=2, local_device_count=2)
+    assert T.per_device_batch_size(TrainConfig(global_batch_size=8), 4, 2) == 2
+    assert T.per_device_batch_size(TrainConfig(batch_size=3), 4, 2) == 3
+
+
+# ------------------------------------------------------------------------------ the step
+
+TWO_DEVICE_SCRIPT = textwrap.dedent("""
+    import os, pickle, sys
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    import jax
+    import numpy as np
+    jax.config.update("jax_default_matmul_precision", "highest")
+    from flax.jax_utils import unreplicate
+    from ctmvs_jax import train as T
+
+    with open(sys.argv[1], "rb") as f:
+        job = pickle.load(f)
+    assert jax.local_device_count() == 2, jax.devices()
+    steps = T.build_step_functions(job["model"], job["train"], job["steps_per_epoch"], job["frozen"])
+    state = T.replicate(job["state"])
+    # [1 device, 2 samples] -> [2 devices, 1 sample]
+    batch = jax.tree.map(lambda x: np.asarray(x).reshape((2, 1) + np.shape(x)[2:]), job["batch"])
+    new_state, metrics, _ = steps.train_step(state, batch)
+    new_state = jax.device_get(new_state)
+    replicas_equal = all(np.array_equal(x[0], x[1]) for x in jax.tree.leaves(new_state))
+    with open(sys.argv[2], "wb") as f:
+        pickle.dump({"state": jax.tree.map(lambda x: x[0], new_state),
+                     "metrics": jax.device_get(metrics), "replicas_equal": replicas_equal}, f)
+""")
+
+
+@pytest.fixture(scope="module")
+def two_device_step(setup, first_batch, tmp_path_factory):
+    """Start the 2-device run of one step in a subprocess (it compiles while we do other work)."""
+    folder = tmp_path_factory.mktemp("two_devices")
+    job = {"model": TINY, "train": make_config(Path(".")).train,
+           "steps_per_epoch": setup.train_pipe.steps_per_epoch, "frozen": setup.frozen,
+           "state": jax.device_get(setup.state), "batch": first_batch}
+    with open(folder / "job.pkl", "wb") as f:
+        pickle.dump(job, f)
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    process = subprocess.Popen([sys.executable, "-c", TWO_DEVICE_SCRIPT, str(folder / "job.pkl"),
+                                str(folder / "out.pkl")], env=env, stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True)
+    yield process, folder / "out.pkl"
+    if process.poll() is None:
+        process.kill()
+
+
+@pytest.fixture(scope="module")
+def one_device_step(setup, first_batch):
+    """One step on one device with the concatenated batch (the compiled step every run shares)."""
+    new_state, metrics, _ = setup.steps.train_step(T.replicate(setup.state), first_batch)
+    return jax.device_get(jax.tree.map(lambda x: x[0], new_state)), jax.device_get(metrics)
+
+
+def _adam_first_moments(opt_state) -> dict:
+    """``{params path: mu}`` (``0.1 * (g + wd * p)`` after one step: the gradient up to known
+    terms); frozen parameters have none."""
+    moments = {}
+    for path, x in jax.tree_util.tree_leaves_with_path(opt_state):
+        names = [getattr(k, "name", None) for k in path]
+        if "mu" in names:
+            moments[tuple(k.key for k in path[names.index("mu") + 1:])] = np.asarray(x)
+    return moments
+
+
+def test_pmap_on_two_devices_equals_one_device_on_the_concatenated_batch(two_device_step,
+                                                                         one_device_step, setup):
+    process, out_path = two_device_step
+    log, _ = process.communicate(timeout=900)
+    assert process.returncode == 0, log[-4000:]
+    with open(out_path, "rb") as f:
+        two = pickle.load(f)
+    one_state, one_metrics = one_device_step
+    assert two["replicas_equal"], "the devices' states diverged"
+    for key in ("loss/total", "loss/stage1/ce", "loss/stage3/fm", "stage3/abs_depth_error"):
+        np.testing.assert_allclose(two["metrics"][key][0], one_metrics[key][0], rtol=2e-5, err_msg=key)
+    np.testing.assert_allclose(two["metrics"]["grad_norm"][0], one_metrics["grad_norm"][0], rtol=1e-4)
+    # Gradients (through Adam's first moment): float32 reduction-order noise only. Train-mode
+    # gradients of this network amplify rounding noise (nearly uniform probabilities, ReLU and
+    # BatchNorm kinks; see test_train_parity.py), so a single element may move by a few percent
+    # of its tensor's max while the whole gradient agrees to ~1e-5; tensors whose gradient is
+    # structurally zero (a DCN bias before a train-mode BatchNorm) hold pure rounding noise,
+    # hence the floor relative to the largest gradient.
+    two_mu = _adam_first_moments(two["state"].opt_state)
+    one_mu = _adam_first_moments(one_state.opt_state)
+    assert set(two_mu) == set(one_mu) == set(flatten_dict(one_state.params)) - DEAD_BRANCHES
+    floor = 1e-6 * max(np.abs(b).max() for b in one_mu.values())
+    for path, b in one_mu.items():
+        np.testing.assert_allclose(two_mu[path], b, rtol=0, atol=5e-2 * np.abs(b).max() + floor,
+                                   err_msg=str(path))
+    flat = lambda moments: np.concatenate([np.ravel(moments[p]) for p in sorted(one_mu)])
+    relative = np.linalg.norm(flat(two_mu) - flat(one_mu)) / np.linalg.norm(flat(one_mu))
+    assert relative <= 1e-3, relative
+    for a, b in zip(jax.tree.leaves(two["state"].batch_stats), jax.tree.leaves(one_state.batch_stats)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    # An Adam step-1 update is -lr * sign(g + wd * p): where the gradient is clearly away from 0
+    # both runs take the same step; elsewhere float noise may flip it (at most 2 lr apart).
+    lr = float(one_metrics["lr"][0])
+    two_params = flatten_dict(two["state"].params)
+    for path, b in flatten_dict(one_state.params).items():
+        a = two_params[path]
+        assert np.abs(a - b).max() <= 2 * lr * (1 + 1e-5), path
+        if path in one_mu:
+            clear = np.abs(one_mu[path]) > 0.1 * np.abs(one_mu[path]).max() + floor
+            np.testing.assert_allclose(a[clear], b[clear], rtol=0, atol=1e-6, err_msg=str(path))
+
+
+def test_one_step_updates_all_but_the_dead_branches(setup, one_device_step):
+    new_state, metrics = one_device_step
+    assert metrics["finite"][0] == 1.0 and int(new_state.step) == 1
+    before = flatten_dict(setup.state.params)
+    after = flatten_dict(new_state.params)
+    unchanged = {path for path in before if np.array_equal(after[path], before[path])}
+    assert unchanged == DEAD_BRANCHES
+    np.testing.assert_allclose(metrics["lr"][0], 1e-3 / 3, rtol=1e-6)
+
+
+def test_non_finite_loss_leaves_the_state_untouched(setup, first_batch):
+    poisoned = dict(first_batch, images=np.full_like(first_batch["images"], np.nan))
+    new_state, metrics, _ = setup.steps.train_step(T.replicate(setup.state), poisoned)
+    new_state = jax.device_get(jax.tree.map(lambda x: x[0], new_state))
+    assert metrics["finite"][0] == 0.0
+    assert int(new_state.skipped_steps) == 1 and int(new_state.step) == 0
+    for a, b in zip(jax.tree.leaves(new_state.params), jax.tree.leaves(setup.state.params)):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(jax.tree.leaves(new_state.batch_stats), jax.tree.leaves(setup.state.batch_stats)):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(jax.tree.leaves(new_state.opt_state), jax.tree.leaves(setup.state.opt_state)):
+        np.testing.assert_array_equal(a, b)
+
+
+# ------------------------------------------------------------------------------ runs
+
+def _event_tags(workdir: Path) -> set[str]:
+    """Tags in the TensorBoard event files (TFRecord framing, read with tensorboardX's protos)."""
+    from tensorboardX.proto import event_pb2
+
+    tags = set()
+    for path in workdir.glob("events.out.tfevents.*"):
+        data = path.read_bytes()
+        offset = 0
+        while offset + 12 <= len(data):
+            (length,) = struct.unpack("<Q", data[offset:offset + 8])
+            record = data[offset + 12: offset + 12 + length]
+            offset += 12 + length + 4
+            event = event_pb2.Event.FromString(record)
+            tags.update(v.tag for v in event.summary.value)
+    return tags
+
+
+@pytest.fixture(scope="module")
+def learning_run(data_root, tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("learning")
+    config = make_config(data_root, validate_at_start=True)
+    return workdir, T.train_and_evaluate(config, workdir, progress=False)
+
+
+def test_synthetic_run_learns(learning_run, setup):
+    workdir, result = learning_run
+    history = result["val_history"]
+    assert [it for it, _ in history] == [0, setup.train_pipe.steps_per_epoch,
+                                         2 * setup.train_pipe.steps_per_epoch]
+    start = history[0][1]["val/stage3/abs_depth_error"]
+    end = history[-1][1]["val/stage3/abs_depth_error"]
+    assert end < 0.7 * start, [h["val/stage3/abs_depth_error"] for _, h in history]
+    assert result["skipped_steps"] == 0
+    tags = _event_tags(workdir)
+    for tag in ("train/loss/total", "train/loss/stage1/ce", "train/loss/stage2/fm", "train/lr",
+                "train/grad_norm", "train/skipped_steps", "train/stage3/within_2mm",
+                "val/stage3/abs_depth_error", "val/stage3/epe", "train/ref_image",
+                "train/depth_pred", "val/depth_gt", "val/depth_error"):
+        assert tag in tags, tag
+    checkpoints = T.Checkpoints(workdir / "checkpoints")
+    steps = checkpoints.steps()
+    checkpoints.close()
+    assert steps[-1] == result["iteration"] == LEARNING_EPOCHS * setup.train_pipe.steps_per_epoch
+
+
+@pytest.fixture(scope="module")
+def resume_runs(data_root, tmp_path_factory):
+    full_dir, cut_dir = tmp_path_factory.mktemp("full"), tmp_path_factory.mktemp("cut")
+    full = T.train_and_evaluate(make_config(data_root, max_steps=STEPS_FULL,
+                                            checkpoint_every=STEPS_CUT), full_dir, progress=False)
+    cut = T.train_and_evaluate(make_config(data_root, max_steps=STEPS_CUT), cut_dir, progress=False)
+    resumed = T.train_and_evaluate(make_config(data_root, max_steps=STEPS_FULL), cut_dir,
+                                   resume=True, progress=False)
+    return dict(full=full, cut=cut, resumed=resumed, full_dir=full_dir)
+
+
+def test_interrupt_and_resume_equals_an_uninterrupted_run(resume_runs):
+    full, cut, resumed = resume_runs["full"], resume_runs["cut"], resume_runs["resumed"]
+    assert cut["iteration"] == STEPS_CUT and resumed["iteration"] == full["iteration"] == STEPS_FULL
+    for part in ("params", "batch_stats", "opt_state", "step", "rng"):
+        for a, b in zip(jax.tree.leaves(getattr(resumed["state"], part)),
+                        jax.tree.leaves(getattr(full["state"], part))):
+            np.testing.assert_array_equal(a, b, err_msg=part)
+    assert not np.array_equal(jax.tree.leaves(cut["state"].params)[0],
+                              jax.tree.leaves(full["state"].params)[0])
+
+
+def test_a_corrupt_latest_checkpoint_is_reported_and_the_previous_used(resume_runs, setup,
+                                                                      tmp_path, caplog):
+    folder = tmp_path / "checkpoints"
+    shutil.copytree(resume_runs["full_dir"] / "checkpoints", folder)
+    listing = T.Checkpoints(folder)
+    assert listing.steps() == [STEPS_CUT, STEPS_FULL]
+    listing.close()
+    for path in (folder / str(STEPS_FULL) / "state").rglob("*"):
+        if path.is_file():
+            path.write_bytes(b"\x00garbage" * 3)
+    checkpoints = T.Checkpoints(folder)
+    with caplog.at_level(logging.WARNING, logger="ctmvs_jax.train"):
+        state, meta, step = checkpoints.restore(setup.state)
+    checkpoints.close()
+    assert step == STEPS_CUT and int(state.step) == STEPS_CUT
+    assert meta["data"] == {"epoch": 0, "step": STEPS_CUT}
+    assert f"checkpoint {folder / str(STEPS_FULL)} is unreadable" in caplog.text
+    assert f"falling back to step {STEPS_CUT}" in caplog.text
+
+
+def test_a_checkpoint_of_another_config_is_rejected_clearly(resume_runs, setup):
+    path = ("feature", "conv0_0", "conv", "kernel")
+    flat = flatten_dict(setup.state.params)
+    flat[path] = np.zeros((3, 3, 3, 16), np.float32)  # a wider FeatureNet
+    other = setup.state.replace(params=unflatten_dict(flat))
+    checkpoints = T.Checkpoints(resume_runs["full_dir"] / "checkpoints")
+    with pytest.raises(T.CheckpointMismatchError,
+                       match=r"params/feature/conv0_0/conv/kernel \(official feature\.conv0\.0\.conv"
+                             r"\.weight\): checkpoint \(3, 3, 3, 8\), config expects \(3, 3, 3, 16\)"):
+        checkpoints.restore(other)
+    checkpoints.close()
+
+
+# ------------------------------------------------------------------------------ the CLI
+
+def _cli():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("train_cli", REPO_ROOT / "train.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_cli_reports_a_missing_data_folder(tmp_path, capsys):
+    cli = _cli()
+    missing = tmp_path / "nowhere"
+    assert cli.main(["--preset", "synthetic", "--data", str(missing)]) == 2
+    err = capsys.readouterr().err
+    assert f"the data folder {missing.resolve()} does not exist" in err
+    assert "--generate-synthetic" in err
+
+
+def test_cli_overrides_and_presets(capsys, data_root):
+    cli = _cli()
+    assert cli.main(["--preset", "blendedmvs", "--data", str(data_root), "--set", "train.lr=5e-4",
+                     "model.dtype=bfloat16", "--print-config"]) == 0
+    import json
+
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["train"]["lr"] == 5e-4 and printed["model"]["dtype"] == "bfloat16"
+    assert printed["data"]["num_views"] == 4 and printed["data"]["height"] == 576
+    assert printed["train"]["lr_milestones"] == [6, 10, 14]
+    assert cli.main(["--preset", "dtu", "--set", "train.nonsense=1", "--print-config"]) == 2
+    assert "TrainConfig has no field 'nonsense'" in capsys.readouterr().err
