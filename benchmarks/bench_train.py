@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -38,37 +37,26 @@ CONFIGS = {
 }
 DEFAULT_RUNS = (("3-128-160", False), ("5-512-640", False), ("5-512-640", True))
 NUM_DEPTH = 192
-DEPTH_MIN, DEPTH_INTERVAL = 425.0, 2.65  # DTU's sweep with interval scale 1.06
 SCENE_DEPTH = 650.0
 
 
 def synthetic_batch(views: int, height: int, width: int) -> dict:
-    """A batch of one sample (leading device axis of 1) with a ring of cameras looking at a
-    fronto-parallel plane: images, per-stage matrices, GT and source GT for the FM loss."""
+    """A batch of one sample (leading device axis of 1): ``bench_model``'s images and camera rig
+    plus a fronto-parallel GT plane at every stage (reference and source views, for the FM loss)."""
     import numpy as np
 
-    rng = np.random.default_rng(0)
-    sample = {"images": rng.uniform(size=(1, views, 3, height, width)).astype(np.float32),
-              "proj_matrices": {}, "depth": {}, "mask": {}, "src_depths": {}, "src_masks": {}}
+    from bench_model import synthetic_inputs  # noqa: E402 (benchmarks/ is on sys.path)
+
+    images, proj, depth_values = synthetic_inputs(views, height, width, NUM_DEPTH)
+    sample = {"images": images, "proj_matrices": proj, "depth_values": depth_values,
+              "depth": {}, "mask": {}, "src_depths": {}, "src_masks": {},
+              "valid": np.ones((1,), bool)}
     for stage, scale in (("stage1", 4), ("stage2", 2), ("stage3", 1)):
-        m = np.zeros((1, views, 2, 4, 4), np.float32)
-        for v in range(views):
-            angle = 0.05 * v
-            m[0, v, 0, :3, :3] = [[np.cos(angle), 0, np.sin(angle)], [0, 1, 0],
-                                  [-np.sin(angle), 0, np.cos(angle)]]
-            m[0, v, 0, :3, 3] = [-30.0 * v, 0.0, 0.0]
-            m[0, v, 0, 3, 3] = 1
-            f = 1.2 * width / scale
-            m[0, v, 1, :3, :3] = [[f, 0, width / scale / 2], [0, f, height / scale / 2], [0, 0, 1]]
-            m[0, v, 1, 3, 3] = 1
-        sample["proj_matrices"][stage] = m
         h, w = height // scale, width // scale
         sample["depth"][stage] = np.full((1, h, w), SCENE_DEPTH, np.float32)
         sample["mask"][stage] = np.ones((1, h, w), np.float32)
         sample["src_depths"][stage] = np.full((1, views - 1, h, w), SCENE_DEPTH, np.float32)
         sample["src_masks"][stage] = np.ones((1, views - 1, h, w), np.float32)
-    sample["depth_values"] = (DEPTH_MIN + DEPTH_INTERVAL * np.arange(NUM_DEPTH, dtype=np.float32))[None]
-    sample["valid"] = np.ones((1,), bool)
     return {k: add_device_axis(v) for k, v in sample.items()}
 
 
@@ -80,13 +68,6 @@ def add_device_axis(value):
     return np.asarray(value)[None]
 
 
-def peak_memory_gb(device) -> float:
-    stats = device.memory_stats() if hasattr(device, "memory_stats") else None
-    if stats and "peak_bytes_in_use" in stats:
-        return stats["peak_bytes_in_use"] / 1e9
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # KiB -> GB
-
-
 def run_one(name: str, repeats: int, remat: bool, dtype: str, loss: str, cache: str) -> dict:
     import jax
     import numpy as np
@@ -94,6 +75,7 @@ def run_one(name: str, repeats: int, remat: bool, dtype: str, loss: str, cache: 
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    from bench_model import peak_memory_gb
     from ctmvs_jax import train as T
     from ctmvs_jax.config import CTMVSNetConfig, TrainConfig
     from ctmvs_jax.model import CTMVSNet

@@ -11,7 +11,10 @@ Building blocks (pure functions and Flax linen modules, channels-last internally
 - :mod:`ctmvs_jax.cost_volume`: adaptive-weight cost volume and DFGA.
 - :mod:`ctmvs_jax.unet3d`: the 3D U-Net cost regulariser.
 - :mod:`ctmvs_jax.model`: the ``CTMVSNet`` cascade.
+- :mod:`ctmvs_jax.losses`: CE and the paper's FM loss (functional, batched, masked).
 - :mod:`ctmvs_jax.convert`: official PyTorch weights in and out.
+- :mod:`ctmvs_jax.train`, :mod:`ctmvs_jax.inference`, :mod:`ctmvs_jax.demo`: training, batched
+  inference / fusion / metrics, the shipped demo.
 """
 
 from ctmvs_jax.attention import AMT, AMTStage, EncoderLayer, LinearAttention, linear_attention
@@ -21,6 +24,7 @@ from ctmvs_jax.deform_conv import DeformConv2d, deform_conv2d
 from ctmvs_jax.feature_net import FeatureNet
 from ctmvs_jax.geometry import compose_projection, warp_features
 from ctmvs_jax.layers import BatchNorm
+from ctmvs_jax.losses import LossWeights, cascade_loss, cross_entropy_loss, feature_metric_loss
 from ctmvs_jax.model import CTMVSNet, depth_from_probability
 from ctmvs_jax.unet3d import CostRegNet
 
@@ -29,6 +33,7 @@ __version__ = "0.1.0"
 __all__ = [
     "AMT", "AMTStage", "BatchNorm", "Config", "CTMVSNet", "CTMVSNetConfig", "CostRegNet", "DFGA",
     "DataConfig", "DeformConv2d", "DepthNet", "EncoderLayer", "FeatureNet", "LinearAttention",
-    "TrainConfig", "compose_projection", "deform_conv2d", "depth_from_probability", "get_preset",
+    "LossWeights", "TrainConfig", "cascade_loss", "compose_projection", "cross_entropy_loss",
+    "deform_conv2d", "depth_from_probability", "feature_metric_loss", "get_preset",
     "linear_attention", "warp_features",
 ]

@@ -155,7 +155,10 @@ class CTMVSNet(nn.Module):
                 "feature_ori": pyramid[stage][:, 0],
                 "feature_amt": enhanced[stage][:, 0],
             }
-            prev_depth, prev_raw_cost = depth, raw_cost
+            # The next stage's DFGA reads this stage's raw cost without gradient (the official
+            # DepthNet returns ``coarse_cost.detach()``; the paper does not say), and its
+            # hypotheses come from the depth without gradient (``depth.detach()``).
+            prev_depth, prev_raw_cost = depth, jax.lax.stop_gradient(raw_cost)
         outputs["depth"] = outputs[f"stage{cfg.num_stages}"]["depth"]
         outputs["photometric_confidence"] = outputs[f"stage{cfg.num_stages}"]["photometric_confidence"]
         return outputs

@@ -47,24 +47,6 @@ FIXTURE = Path(os.environ.get("CTMVS_TRAIN_FIXTURE",
 BIG_KERNEL = "DepthNet.dfga.upsample1.conv.weight"
 STEPS_PER_EPOCH = 1000  # the fixture's assumed len(TrainImgLoader); irrelevant at step 0
 DECIDED_FACTOR = 2.0  # pixels whose top-1/top-2 (or GT-bin) margin exceeds 2x the atol
-# Parameters upstream of the stage-2 3D U-Net (they receive the stage-2 CE gradient): the
-# FeatureNet trunk and stage-1/2 heads, AMT 1/2, the stage-1/2 weight nets, DFGA level 1 and the
-# stage-2 U-Net. In train mode this gradient is ill-conditioned: the stage-2 probabilities are
-# almost uniform (mean max 0.0329 vs 1/32) and ReLU / BatchNorm kinks in the U-Net make it jump
-# with the U-Net's input (measured with a float64 torch U-Net: i.i.d. relative input noise of
-# 1e-6 moves these gradients by 5e-6 of their max, 5e-6 by 4e-2). Our U-Net input matches the
-# official one to ~5e-6 (float32 rounding of another implementation; every forward quantity is
-# within the fixture's tolerances), and our U-Net backward on that input equals a float64 torch
-# U-Net to 3.5e-6 of max. So these gradients are held to the fixture's per-tensor atol or its
-# per-group rtol, and otherwise to CONDITIONED_RTOL of the tensor's max (the sensitivity measured
-# above); all of them together to STAGE2_FED_REL_L2 in relative L2 norm.
-STAGE2_FED = re.compile(r"^(feature\.(conv\d|out[12]|inner1)|AMT\.(AMT[12]|dim_reduction_1|smooth_1)"
-                        r"|DepthNet\.weight_net\.[01]|DepthNet\.dfga\.(upsample1|conv0_0|output1)"
-                        r"|cost_regularization\.1)\.")
-CONDITIONED_RTOL = 5e-2
-STAGE2_FED_REL_L2 = 1e-3
-
-
 def parameter_group(key: str) -> str:
     """The fixture's gradient group of an official parameter name (e.g. ``amt_stage2``)."""
     m = re.match(r"feature\.(conv\d|out\d|inner\d)", key)
@@ -86,9 +68,9 @@ def parameter_group(key: str) -> str:
 
 
 def gradient_tolerance(meta, key: str, reference: np.ndarray) -> tuple[float, str]:
-    """``(tolerance, rule)`` for ``max|g - g_ref|`` of one tensor: the fixture's atol or group
-    rtol (the coarser of the two, as its strategy allows); stage-2-fed tensors at least
-    ``CONDITIONED_RTOL * max|g_ref|``."""
+    """``(tolerance, rule)`` for ``max|g - g_ref|`` of one tensor, the fixture's criterion: its
+    per-tensor atol, or the coarser per-group rtol times ``max|g_ref|`` (structurally-zero and
+    eps-only tensors: atol only)."""
     advice = meta["tolerance_advice"]["grads"]
     special = set(advice["structurally_zero"]["keys"]) | set(advice["eps_only"]["keys"])
     tolerance, rule = advice["atol_per_tensor"][key], "atol"
@@ -96,10 +78,6 @@ def gradient_tolerance(meta, key: str, reference: np.ndarray) -> tuple[float, st
         group = advice["rtol_vs_tensor_max_per_group"][parameter_group(key)] * np.abs(reference).max()
         if group > tolerance:
             tolerance, rule = group, "group rtol"
-    if key not in special and STAGE2_FED.match(key):
-        conditioned = CONDITIONED_RTOL * np.abs(reference).max()
-        if conditioned > tolerance:
-            tolerance, rule = conditioned, "stage-2 conditioning"
     return float(tolerance), rule
 
 
@@ -402,36 +380,8 @@ def test_ce_targets_and_losses(parity):
     _assert_within(compare_losses(parity))
 
 
-def stage2_fed_relative_l2(p) -> float:
-    """``||g - g_ref|| / ||g_ref||`` over all stage-2-fed gradients (noise-only tensors out)."""
-    advice = p["meta"]["tolerance_advice"]["grads"]
-    special = set(advice["structurally_zero"]["keys"]) | set(advice["eps_only"]["keys"])
-    ours, ref = [], []
-    for key, reference in p["data"].items():
-        name = key[len("grads/"):]
-        if key.startswith("grads/") and STAGE2_FED.match(name) and name not in special:
-            ours.append(p["grads"][name].astype(np.float64).ravel())
-            ref.append(reference.astype(np.float64).ravel())
-    ours, ref = np.concatenate(ours), np.concatenate(ref)
-    return float(np.linalg.norm(ours - ref) / np.linalg.norm(ref))
-
-
 def test_gradients_of_every_parameter(parity):
     _assert_within(compare_grads(parity))
-    assert stage2_fed_relative_l2(parity) <= STAGE2_FED_REL_L2
-
-
-def test_gradients_outside_the_stage2_path_meet_the_fixture_tolerances(parity):
-    """Everything the stage-2 loss does not reach (stage-1 U-Net, stage 3) and DFGA's big kernel:
-    the fixture's own criterion (per-tensor atol, or the coarser per-group rtol)."""
-    results = compare_grads(parity)
-    _assert_within({k: v for k, v in results.items()
-                    if not STAGE2_FED.match(k.split(" ")[0] + ".") or k.startswith(BIG_KERNEL)})
-    for key, (error, tolerance) in results.items():
-        name = key.split(" ")[0]
-        if not STAGE2_FED.match(name + ".") and key == name:
-            assert gradient_tolerance(parity["meta"], name, parity["data"][f"grads/{name}"])[1] != \
-                "stage-2 conditioning"
 
 
 def test_batch_norm_running_statistics(parity):
@@ -479,10 +429,6 @@ if __name__ == "__main__":
         rows = compare(results)
         ratio = {k: e / t if t else (0.0 if e == 0 else np.inf) for k, (e, t) in rows.items()}
         worst = max(ratio, key=ratio.get)
-        if title == "gradients":
-            print(json.dumps({"quantity": "stage-2-fed gradients, relative L2",
-                              "value": stage2_fed_relative_l2(results),
-                              "tolerance": STAGE2_FED_REL_L2}))
         print(json.dumps({"quantity": title, "n": len(rows), "worst": worst,
                           "max_error": rows[worst][0], "tolerance": rows[worst][1],
                           "max_error_over_tolerance": ratio[worst],
