@@ -98,7 +98,7 @@ def split_overrides(overrides: list[str]) -> tuple[list[str], list[str]]:
 
 def fusion_config_for(preset: str, dataset: str, method: str | None, overrides: list[str]):
     """The official thresholds of ``method`` for the data set, then ``fusion.<field>=v``."""
-    from ctmvs_jax.config import _parse_value
+    from ctmvs_jax.config import parse_value
     from ctmvs_jax.fusion import FusionConfig
 
     method = method or DEFAULT_FUSION.get(preset, FALLBACK_FUSION)
@@ -110,7 +110,7 @@ def fusion_config_for(preset: str, dataset: str, method: str | None, overrides: 
         if not sep or field not in names:
             raise ValueError(f"override {item!r}: expected fusion.<field>=value with a field of "
                              f"FusionConfig ({', '.join(sorted(names))})")
-        value = _parse_value(text.strip(), getattr(config, field), f"override {key.strip()}")
+        value = parse_value(text.strip(), getattr(config, field), f"override {key.strip()}")
         config = dataclasses.replace(config, **{field: value})
     return config
 

@@ -240,7 +240,7 @@ def get_preset(name: str) -> Config:
     raise ValueError(f"unknown preset {name!r}: expected one of dtu, blendedmvs, tnt, synthetic")
 
 
-def _parse_value(text: str, current: Any, where: str) -> Any:
+def parse_value(text: str, current: Any, where: str) -> Any:
     if isinstance(current, bool):
         if text.lower() in ("1", "true", "yes", "on"):
             return True
@@ -287,7 +287,7 @@ def apply_overrides(config: Config, overrides: list[str]) -> Config:
             raise ValueError(
                 f"override {item!r}: {type(section).__name__} has no field {field_name!r} "
                 f"(fields: {', '.join(sorted(names))})")
-        value = _parse_value(text.strip(), getattr(section, field_name), f"override {key}")
+        value = parse_value(text.strip(), getattr(section, field_name), f"override {key}")
         config = dataclasses.replace(
             config, **{section_name: dataclasses.replace(section, **{field_name: value})})
     return config

@@ -135,17 +135,21 @@ def run_demo(out_dir: str | os.PathLike, checkpoint: str | os.PathLike | None = 
     checkpoint = Path(checkpoint) if checkpoint is not None else demo_checkpoint()
     scan = f"scan{DEMO_SEED}"
 
-    def evaluate(variables, folder: Path, label: str) -> dict:
+    def evaluate(predictor, folder: Path, label: str) -> dict:
         return inference.run_evaluation(
-            config, folder, variables=variables, fusion_config=fusion_config, scans=[scan],
-            progress=progress, extra_summary={"weights": label})
+            config, folder, variables=None, predictor=predictor, fusion_config=fusion_config,
+            scans=[scan], progress=progress, extra_summary={"weights": label})
 
-    summary = evaluate(inference.load_variables(checkpoint, config.model), out_dir,
-                       str(checkpoint))
+    predictor = inference.Predictor(inference.load_variables(checkpoint, config.model),
+                                    config.model)
+    summary = evaluate(predictor, out_dir, str(checkpoint))
     if not compare_untrained:
         return summary
-    untrained = evaluate(inference.random_variables(config.model, seed=config.train.seed),
-                         out_dir / "untrained", "untrained (PyTorch-default initialisation)")
+    # The same compiled network with fresh weights (PyTorch's default initialisation).
+    untrained_predictor = predictor.with_variables(
+        inference.random_variables(config.model, seed=config.train.seed))
+    untrained = evaluate(untrained_predictor, out_dir / "untrained",
+                         "untrained (PyTorch-default initialisation)")
     rows = compare_runs(summary, untrained, scan)
     atomic_write_bytes(out_dir / "demo_comparison.json", json.dumps(rows, indent=2).encode())
     atomic_write_bytes(out_dir / "demo_comparison.md", _comparison_markdown(rows, scan).encode())

@@ -524,6 +524,24 @@ class Predictor:
     def num_devices(self) -> int:
         return len(self.devices)
 
+    def with_variables(self, variables: Mapping) -> "Predictor":
+        """The same network with other weights of the same shapes (e.g. a second checkpoint),
+        sharing this predictor's compiled executables: no recompilation."""
+        other = object.__new__(Predictor)
+        other.__dict__.update(self.__dict__)
+        variables = {k: variables[k] for k in ("params", "batch_stats") if k in variables}
+        if jax.tree.structure(variables) != jax.tree.structure(
+                {k: self._variables[k] for k in variables}):
+            raise ValueError("Predictor.with_variables: the variables' tree differs from the "
+                             "compiled model's")
+        if self.num_devices > 1:
+            from flax.jax_utils import replicate
+
+            other._variables = replicate(variables, self.devices)
+        else:
+            other._variables = jax.device_put(variables, self.devices[0])
+        return other
+
     @property
     def batch_size(self) -> int:
         """Reference views per compiled call: ``num_devices * per_device_batch``."""
@@ -984,7 +1002,8 @@ def run_evaluation(config: Config, out_dir: str | os.PathLike, *, variables: Map
                    previews: bool = True, stage_previews: bool = False,
                    dtu_eval_root: str | os.PathLike | None = None, tnt_tau: float | None = None,
                    per_device_batch: int = 1, progress: bool = True,
-                   extra_summary: Mapping | None = None) -> dict:
+                   extra_summary: Mapping | None = None,
+                   predictor: Predictor | None = None) -> dict:
     """Inference, fusion and metrics for every scan of ``config.data`` (root, kind, lists).
 
     Writes, under ``out_dir``: per scan the official layout (:func:`infer_scene`), the masks and
@@ -1001,6 +1020,8 @@ def run_evaluation(config: Config, out_dir: str | os.PathLike, *, variables: Map
       variables: the weights (None only with ``run_inference=False``).
       fusion_config: a :class:`ctmvs_jax.fusion.FusionConfig` (required with ``run_fusion``).
       scans: scan names (default: the loader's list).
+      predictor: a ready :class:`Predictor` to use instead of building one from ``variables``
+        (e.g. :meth:`Predictor.with_variables`, to evaluate several weights with one compile).
     Returns:
       the summary written to ``eval_summary.json``.
     """
@@ -1023,8 +1044,9 @@ def run_evaluation(config: Config, out_dir: str | os.PathLike, *, variables: Map
         "devices": [str(d) for d in jax.local_devices()], **dict(extra_summary or {}),
         "per_scan": {},
     }
-    predictor = None
-    if run_inference:
+    if not run_inference:
+        predictor = None
+    elif predictor is None:
         if variables is None:
             raise ValueError("run_evaluation: variables are required to run inference")
         predictor = Predictor(variables, config.model, per_device_batch=per_device_batch)

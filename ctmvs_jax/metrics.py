@@ -79,6 +79,8 @@ def read_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
     if not os.path.exists(path):
         raise FileNotFoundError(f"read_ply: {path} does not exist")
     geometry = trimesh.load(path, process=False)
+    if isinstance(geometry, trimesh.Scene) and not geometry.geometry:
+        return np.zeros((0, 3), np.float64), None  # a valid PLY with no vertices (e.g. fusion kept none)
     if not hasattr(geometry, "vertices"):
         raise ValueError(f"read_ply: {path} holds no vertices (got {type(geometry).__name__})")
     vertices = np.asarray(geometry.vertices, np.float64).reshape(-1, 3)

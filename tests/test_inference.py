@@ -211,6 +211,21 @@ def test_predictor_compiles_once_per_shape_and_keeps_order():
         assert shapes == [(h // 4, w // 4), (h // 2, w // 2), (h, w)]
 
 
+def test_with_variables_reuses_the_compiled_network():
+    predictor = inference.Predictor({"params": {"w": np.float32(2.0)}, "batch_stats": {}},
+                                    forward_fn=_fake_forward, devices=jax.local_devices()[:1])
+    sample = _sample(2, 32, 32, 0)
+    first = predictor.predict([sample])[0]
+    other = predictor.with_variables({"params": {"w": np.float32(-1.0)}, "batch_stats": {}})
+    second = other.predict([sample])[0]
+    assert other.compiled_shapes == predictor.compiled_shapes == ((2, 32, 32, 8),)
+    np.testing.assert_allclose(second.depth, sample["images"][0, 0] * -1.0 + 0.0, rtol=1e-6)
+    np.testing.assert_array_equal(predictor.predict([sample])[0].depth, first.depth)  # unchanged
+    with pytest.raises(ValueError, match="tree differs"):
+        predictor.with_variables({"params": {"w": np.float32(1.0), "b": np.float32(0.0)},
+                                  "batch_stats": {}})
+
+
 def test_predictor_pmaps_over_devices_and_pads_the_last_batch(tmp_path):
     """Two forced host devices, five reference views, two per device: batches of 4, the last
     one padded from 1 to 4."""

@@ -249,3 +249,16 @@ def test_save_results_generic(tmp_path):
     assert json.loads(open(json_path).read())["results"]["Horse"]["fscore"] == 0.5
     md = open(md_path).read()
     assert md.startswith("# T&T") and "| Family | 0.9 | 0.8 | 0.847 |" in md
+
+
+def test_read_ply_of_an_empty_cloud_is_empty(tmp_path):
+    from ctmvs_jax.fusion import write_ply
+    from ctmvs_jax.metrics import read_ply
+
+    write_ply(tmp_path / "empty.ply", np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8))
+    points, colors = read_ply(tmp_path / "empty.ply")
+    assert points.shape == (0, 3) and colors is None
+    write_ply(tmp_path / "two.ply", np.eye(3, dtype=np.float32)[:2], np.full((2, 3), 7, np.uint8))
+    points, colors = read_ply(tmp_path / "two.ply")
+    np.testing.assert_array_equal(points, np.eye(3)[:2])
+    np.testing.assert_array_equal(colors, np.full((2, 3), 7))

@@ -9,6 +9,7 @@ Modules:
               build_dataset.
   pipeline    Pipeline: shuffled, sharded, prefetched batches for pmap.
   synthetic   generate_scene and the layout writers (imports JAX: loaded on first use).
+  colmap      COLMAP sparse model (text / binary) -> the MVSNet scene layout (loaded on first use).
 """
 
 from .datasets import (BlendedMVSDataset, DTUTrainDataset, MVSDataset, MVSEvalDataset,
@@ -18,7 +19,7 @@ from .io import (Camera, MVSFormatError, read_cam, read_image, read_list, read_m
 from .pipeline import Pipeline
 from .samples import STAGES
 
-_LAZY = {"synthetic", "render", "textures", "layouts", "generate_scene", "Scene",
+_LAZY = {"synthetic", "render", "textures", "layouts", "colmap", "generate_scene", "Scene",
          "write_dtu_train_layout", "write_dtu_eval_layout", "write_blendedmvs_layout",
          "write_tanks_layout"}
 
@@ -27,7 +28,7 @@ def __getattr__(name):
     if name in _LAZY:
         import importlib
 
-        if name in ("synthetic", "render", "textures", "layouts"):
+        if name in ("synthetic", "render", "textures", "layouts", "colmap"):
             return importlib.import_module(f".{name}", __name__)
         return getattr(importlib.import_module(".synthetic", __name__), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
