@@ -84,8 +84,9 @@ def export_checkpoint(checkpoint: str | os.PathLike, out: str | os.PathLike = DE
 
 
 def _pick(record: Mapping, section: str, key: str):
+    """A metric as a float, None where it does not exist (e.g. cloud metrics of an empty cloud)."""
     value = record.get(section, {}).get(key)
-    return None if value is None else float(value)
+    return None if value is None or not np.isfinite(float(value)) else float(value)
 
 
 def compare_runs(trained: Mapping, untrained: Mapping, scan: str) -> dict[str, dict]:

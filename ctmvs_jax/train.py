@@ -493,8 +493,11 @@ class Checkpoints:
             policies.BestN(get_metric_fn=lambda metrics: metrics[best_metric], reverse=True, n=1,
                            keep_checkpoints_without_metrics=False),
         ])
-        options = ocp.CheckpointManagerOptions(preservation_policy=preservation, create=True,
-                                               cleanup_tmp_directories=True)
+        # best_fn / best_mode only make orbax write each step's metrics to disk (and read them
+        # back when a resumed run re-opens the folder); the preservation policy decides.
+        options = ocp.CheckpointManagerOptions(
+            preservation_policy=preservation, create=True, cleanup_tmp_directories=True,
+            best_fn=lambda metrics: metrics[best_metric], best_mode="min")
         # Registered handlers let a fresh manager read metadata of existing checkpoints.
         self.manager = ocp.CheckpointManager(
             self.directory, options=options,
@@ -572,7 +575,7 @@ def restore_variables(path: str | os.PathLike, template: Mapping) -> dict:
     """
     from ctmvs_jax import convert
 
-    path = Path(path)
+    path = Path(path).absolute()  # orbax wants absolute paths
     if not path.exists():
         raise FileNotFoundError(f"init checkpoint not found: {path.resolve()}")
     if path.is_file():

@@ -386,3 +386,30 @@ def test_cli_overrides_and_presets(capsys, data_root):
     assert printed["train"]["lr_milestones"] == [6, 10, 14]
     assert cli.main(["--preset", "dtu", "--set", "train.nonsense=1", "--print-config"]) == 2
     assert "TrainConfig has no field 'nonsense'" in capsys.readouterr().err
+
+
+def test_restore_variables_from_a_relative_checkpoint_folder(resume_runs, setup, monkeypatch):
+    """``--init-from runs/x/checkpoints`` and ``python -m ctmvs_jax.demo export`` take paths
+    relative to the working directory (orbax itself wants absolute ones)."""
+    monkeypatch.chdir(resume_runs["full_dir"])
+    template = {"params": setup.state.params, "batch_stats": setup.state.batch_stats}
+    variables = T.restore_variables("checkpoints", template)
+    for a, b in zip(jax.tree.leaves(variables["params"]),
+                    jax.tree.leaves(resume_runs["full"]["state"].params)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_the_best_checkpoint_survives_a_restart(tmp_path):
+    """Keep the last k plus the best by validation error, also across re-opened managers (a
+    resumed run): the metrics must be on disk, not only in the first manager's memory."""
+    state = {"w": np.arange(3, dtype=np.float32)}
+    metric = T.BEST_METRIC
+    first = T.Checkpoints(tmp_path, keep=1)
+    first.save(1, state, {"i": 1}, {metric: 1.0})
+    first.save(2, state, {"i": 2}, {metric: 5.0})
+    first.close()
+    second = T.Checkpoints(tmp_path, keep=1)
+    second.save(3, state, {"i": 3}, {metric: 9.0})
+    second.save(4, state, {"i": 4})  # an intermediate checkpoint without validation
+    second.close()
+    assert T.Checkpoints(tmp_path, keep=1).steps() == [1, 4]
