@@ -5,8 +5,9 @@ Prints one JSON object per line (machine-readable), e.g.::
     {"bench": "forward", "views": 3, "height": 128, "width": 160, "median_s": ..., "runs_s": [...],
      "compile_s": ..., "peak_rss_gb": ..., "device": "cpu", ...}
 
-Each configuration runs in its own subprocess so that peak memory is per configuration (process
-peak RSS on CPU; ``peak_bytes_in_use`` on accelerators). Times are after compilation, median of
+Each configuration runs in its own subprocess so that peak memory is per configuration (on CPU
+the peak RSS during the timed runs, i.e. everything resident but not the compiler's working
+memory, which ``process_peak_rss_gb`` includes; ``peak_bytes_in_use`` on accelerators). Times are after compilation, median of
 ``--repeats`` runs (default 3). Usage::
 
     python benchmarks/bench_model.py                  # all configurations
@@ -54,10 +55,37 @@ def synthetic_inputs(views, height, width, num_depth=192):
 
 
 def peak_memory_gb(device) -> float:
+    """Accelerators: ``peak_bytes_in_use``; CPU: the process's peak RSS (Linux ``VmHWM``: since
+    :func:`reset_peak_rss` when that was called, else since the start)."""
     stats = device.memory_stats() if hasattr(device, "memory_stats") else None
     if stats and "peak_bytes_in_use" in stats:
         return stats["peak_bytes_in_use"] / 1e9
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # KiB -> GB
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1e6  # KiB -> GB
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
+
+
+def reset_peak_rss() -> bool:
+    """Reset the peak-RSS mark (Linux ``/proc/self/clear_refs``) so that what is measured next
+    excludes compilation; False where that is not possible. First hands the heap the compiler
+    freed back to the OS (glibc ``malloc_trim``), or it would still count as resident."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
 
 
 def run_one(name: str, repeats: int, remat: bool) -> dict:
@@ -103,16 +131,20 @@ def run_one(name: str, repeats: int, remat: bool) -> dict:
     start = time.perf_counter()
     jax.block_until_ready(step(*args))
     compile_s = time.perf_counter() - start
+    device = jax.devices()[0]
+    lifetime_peak_gb = peak_memory_gb(device)
+    reset = device.platform == "cpu" and reset_peak_rss()  # measure the runs, not the compiler
     runs = []
     for _ in range(repeats):
         start = time.perf_counter()
         jax.block_until_ready(step(*args))
         runs.append(time.perf_counter() - start)
-    device = jax.devices()[0]
     return {"bench": kind, "config": name, "views": views, "height": height, "width": width,
             "remat": remat, "median_s": float(np.median(runs)), "runs_s": runs,
             "compile_s": compile_s, "peak_memory_gb": peak_memory_gb(device),
-            "memory_kind": "peak_bytes_in_use" if device.platform != "cpu" else "process_peak_rss",
+            "process_peak_rss_gb": lifetime_peak_gb,
+            "memory_kind": ("peak_bytes_in_use" if device.platform != "cpu" else
+                            "peak_rss_during_runs" if reset else "process_peak_rss"),
             "device": device.platform, "device_kind": device.device_kind,
             "jax": jax.__version__}
 

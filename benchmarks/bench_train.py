@@ -10,9 +10,11 @@ camera rig. One JSON object per line, e.g.::
 
 Each configuration runs in two subprocesses sharing a persistent compilation cache: the first
 compiles (``compile_s``, ``compile_peak_rss_gb``), the second loads the compiled step from the
-cache and trains, so its peak memory is the training's own (process peak RSS on CPU, including
-the JAX runtime, the model and the optimiser state; ``peak_bytes_in_use`` on accelerators). Times
-are after compilation, median of ``--repeats`` steps. ``--loss ce`` drops the FM loss (the
+cache and trains. ``peak_memory_gb`` is the peak RSS during the timed steps on CPU (Linux
+``VmHWM`` reset after the first step: the JAX runtime, the compiled step, model, optimiser state
+and batch, but not the compiler's working memory, which ``process_peak_rss_gb`` includes) and
+``peak_bytes_in_use`` on accelerators. Times are after compilation, median of ``--repeats``
+steps. ``--loss ce`` drops the FM loss (the
 official timing's loss: CE on the three stages). Usage::
 
     python benchmarks/bench_train.py                    # 3-128-160, 5-512-640 with / without remat
@@ -75,7 +77,7 @@ def run_one(name: str, repeats: int, remat: bool, dtype: str, loss: str, cache: 
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    from bench_model import peak_memory_gb
+    from bench_model import peak_memory_gb, reset_peak_rss
     from ctmvs_jax import train as T
     from ctmvs_jax.config import CTMVSNetConfig, TrainConfig
     from ctmvs_jax.model import CTMVSNet
@@ -96,20 +98,25 @@ def run_one(name: str, repeats: int, remat: bool, dtype: str, loss: str, cache: 
     state, metrics, _ = steps.train_step(state, batch)
     jax.block_until_ready(metrics)
     compile_s = time.perf_counter() - start
+    device = jax.devices()[0]
+    lifetime_peak_gb = peak_memory_gb(device)
+    # CPU: measure the training steps' own peak RSS (everything resident -- runtime, compiled
+    # step, state, batch -- but not the compiler's working memory).
+    reset = device.platform == "cpu" and reset_peak_rss()
     runs = []
     for _ in range(repeats):
         start = time.perf_counter()
         state, metrics, _ = steps.train_step(state, batch)
         jax.block_until_ready(metrics)
         runs.append(time.perf_counter() - start)
-    device = jax.devices()[0]
     median = float(np.median(runs))
     return {"bench": "train_step", "config": name, "views": views, "height": height,
             "width": width, "remat": remat, "dtype": dtype, "loss": loss, "median_s": median,
             "steps_per_s": 1.0 / median, "runs_s": runs, "compile_s": compile_s,
             "loss_value": float(metrics["loss/total"][0]), "finite": bool(metrics["finite"][0]),
-            "peak_memory_gb": peak_memory_gb(device),
-            "memory_kind": "peak_bytes_in_use" if device.platform != "cpu" else "process_peak_rss",
+            "peak_memory_gb": peak_memory_gb(device), "process_peak_rss_gb": lifetime_peak_gb,
+            "memory_kind": ("peak_bytes_in_use" if device.platform != "cpu" else
+                            "peak_rss_during_steps" if reset else "process_peak_rss"),
             "device": device.platform, "device_kind": device.device_kind, "jax": jax.__version__}
 
 
