@@ -180,14 +180,6 @@ def evaluate(args) -> dict:
             "overrides": list(args.overrides)})
 
 
-def make_demo_data(root: Path, seed: int = 1, height: int = 128, width: int = 160,
-                   num_views: int = 7) -> Path:
-    """A synthetic scene in the DTU-eval layout (see :func:`ctmvs_jax.demo.make_demo_scene`)."""
-    from ctmvs_jax.demo import make_demo_scene
-
-    return make_demo_scene(root, seed, height, width, num_views)
-
-
 def run_demo(out_dir: Path, checkpoint: Path | None = None, overrides: list[str] | None = None,
              progress: bool = True, compare_untrained: bool = True) -> dict:
     """Hook for ``--demo`` (:func:`ctmvs_jax.demo.run_demo`): a generated scene evaluated with

@@ -38,10 +38,10 @@ sys.path.insert(0, str(REPO_ROOT))
 
 
 def _generate(root: Path, views: int, height: int, width: int, seed: int) -> float:
-    import eval as eval_cli
+    from ctmvs_jax.demo import make_demo_scene
 
     start = time.perf_counter()
-    eval_cli.make_demo_data(root, seed=seed, height=height, width=width, num_views=views)
+    make_demo_scene(root, seed=seed, height=height, width=width, num_views=views)
     return time.perf_counter() - start
 
 

@@ -52,7 +52,6 @@ import logging
 import math
 import os
 import re
-import tempfile
 import time
 import zipfile
 from concurrent.futures import ThreadPoolExecutor
@@ -65,6 +64,7 @@ import numpy as np
 from flax.traverse_util import flatten_dict, unflatten_dict
 
 from ctmvs_jax import convert
+from ctmvs_jax.atomic import atomic_path
 from ctmvs_jax.config import Config, CTMVSNetConfig, DataConfig
 from ctmvs_jax.data import io as mvs_io
 from ctmvs_jax.model import CTMVSNet
@@ -92,30 +92,6 @@ _STAGE_KEYS = ("stage1", "stage2", "stage3")
 # ----------------------------------------------------------------------------------------------
 # Atomic writes
 # ----------------------------------------------------------------------------------------------
-
-@contextlib.contextmanager
-def atomic_path(path: str | os.PathLike, fsync: bool = True) -> Iterator[Path]:
-    """Yield a temporary path in ``path``'s folder (same suffix, so writers that pick the format
-    from the extension work); on normal exit it is fsynced and renamed over ``path``
-    (``os.replace``, atomic on POSIX), on an exception removed. Readers therefore see the old
-    file or the complete new one, never a partial write."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{path.suffix}",
-                               dir=path.parent)
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        if fsync:
-            with open(tmp, "rb+") as handle:
-                os.fsync(handle.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600 files
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
 
 def write_pfm_atomic(path: str | os.PathLike, array: np.ndarray) -> None:
     """:func:`ctmvs_jax.data.io.write_pfm`, atomically."""

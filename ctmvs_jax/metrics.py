@@ -29,12 +29,13 @@ import json
 import math
 import multiprocessing
 import os
-import tempfile
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Mapping, NamedTuple, Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
+
+from ctmvs_jax.atomic import atomic_write_bytes
 
 DTU_TEST_SCANS: tuple[int, ...] = (1, 4, 9, 10, 11, 12, 13, 15, 23, 24, 29, 32, 33, 34, 48, 49, 62,
                                    75, 77, 110, 114, 118)
@@ -49,25 +50,6 @@ DTU_TEST_SCANS: tuple[int, ...] = (1, 4, 9, 10, 11, 12, 13, 15, 23, 24, 29, 32, 
 def dtu_ply_name(scan: int) -> str:
     """The official DTU naming the MATLAB evaluation expects: ``mvsnet{scan:03}_l3.ply``."""
     return f"mvsnet{int(scan):03d}_l3.ply"
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to a temp file in the target folder, fsync, then ``os.replace`` it over
-    ``path``: readers see the old file or the complete new one, never a partial write."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def read_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:

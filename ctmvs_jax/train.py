@@ -635,28 +635,22 @@ class SummaryWriter:
             self._writer.close()
 
 
-def _colorize(values: np.ndarray, lo: float, hi: float, valid: np.ndarray, cmap: str) -> np.ndarray:
-    from matplotlib import colormaps
-
-    scaled = np.clip((values - lo) / max(hi - lo, 1e-6), 0.0, 1.0)
-    rgb = (colormaps[cmap](scaled)[..., :3] * 255).astype(np.uint8)
-    return np.where(valid[..., None], rgb, 0).astype(np.uint8)
-
-
 def depth_images(image: np.ndarray, depth: np.ndarray, depth_gt: np.ndarray, mask: np.ndarray,
                  depth_range: tuple[float, float], interval: float) -> dict[str, np.ndarray]:
     """TensorBoard images of one sample: reference image ``[3, H, W]`` in [0, 1], predicted /
     GT depth ``[H, W]`` coloured over ``depth_range``, and the error (0 to
-    ``ERROR_IMAGE_INTERVALS`` intervals) on valid pixels."""
+    ``ERROR_IMAGE_INTERVALS`` intervals) on valid pixels (others in the previews' invalid
+    colour, :func:`ctmvs_jax.visualize.colorize`)."""
+    from ctmvs_jax.visualize import colorize
+
     valid = mask > 0.5
-    everywhere = np.ones_like(valid)
     lo, hi = depth_range
     return {
         "ref_image": (np.clip(np.moveaxis(image, 0, -1), 0, 1) * 255).astype(np.uint8),
-        "depth_pred": _colorize(depth, lo, hi, everywhere, "viridis"),
-        "depth_gt": _colorize(depth_gt, lo, hi, valid, "viridis"),
-        "depth_error": _colorize(np.abs(depth - depth_gt), 0.0, ERROR_IMAGE_INTERVALS * interval,
-                                 valid, "magma"),
+        "depth_pred": colorize(depth, lo, hi, "viridis"),
+        "depth_gt": colorize(depth_gt, lo, hi, "viridis", mask=valid),
+        "depth_error": colorize(np.abs(depth - depth_gt), 0.0, ERROR_IMAGE_INTERVALS * interval,
+                                "magma", mask=valid),
     }
 
 

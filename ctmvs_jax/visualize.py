@@ -13,33 +13,18 @@ written atomically (temp file in the target folder, then ``os.replace``).
 
 from __future__ import annotations
 
-import contextlib
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from ctmvs_jax.atomic import atomic_path
 
 __all__ = ["colorize", "robust_range", "save_map_png", "depth_png", "confidence_png",
            "error_png", "INVALID_COLOR"]
 
 #: RGB in [0, 1] of pixels without a value (no depth / no GT).
 INVALID_COLOR = (0.55, 0.55, 0.55)
-
-
-@contextlib.contextmanager
-def _atomic_target(path: Path):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        yield tmp
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600 files
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
 
 
 def robust_range(values: np.ndarray, mask: np.ndarray | None = None,
@@ -102,7 +87,7 @@ def save_map_png(path: str | os.PathLike, values: np.ndarray, *, vmin: float, vm
     bar.set_label(label, fontsize=8)
     bar.ax.tick_params(labelsize=7)
     path = Path(path)
-    with _atomic_target(path) as tmp:
+    with atomic_path(path, fsync=False) as tmp:  # previews: no fsync, as before
         fig.savefig(tmp, format="png", dpi=dpi, bbox_inches="tight", pad_inches=0.05)
     return path
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from conftest import REPO_ROOT
-from ctmvs_jax import inference
+from ctmvs_jax import demo, inference
 from ctmvs_jax.config import CTMVSNetConfig
 from ctmvs_jax.data.cameras import project
 from ctmvs_jax.data import io as mvs_io
@@ -36,7 +36,7 @@ cli = _load_cli()
 @pytest.fixture(scope="module")
 def data_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("synthetic") / "dtu_eval"
-    return cli.make_demo_data(root, seed=1, height=HEIGHT, width=WIDTH, num_views=VIEWS)
+    return demo.make_demo_scene(root, seed=1, height=HEIGHT, width=WIDTH, num_views=VIEWS)
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ import jax
 import numpy as np
 import pytest
 
-from conftest import SHARED_DIR
+from conftest import SHARED_DIR, fixture_model_config
 from ctmvs_jax import convert
 from ctmvs_jax.config import CTMVSNetConfig
 from ctmvs_jax.model import CTMVSNet
@@ -36,10 +36,7 @@ def parity():
     _require_fixture()
     meta = json.loads(FIXTURE.with_suffix(".json").read_text())
     data = dict(np.load(FIXTURE))
-    kwargs = meta["model_kwargs"]
-    config = CTMVSNetConfig(ndepths=tuple(kwargs["ndepths"]),
-                            depth_interval_ratios=tuple(kwargs["depth_interals_ratio"]),
-                            cost_base_channels=tuple(kwargs["cr_base_chs"]))
+    config = fixture_model_config(meta)
     model = CTMVSNet(config)
     images = data["inputs/imgs"]
     proj = {f"stage{s}": data[f"inputs/proj_matrices/stage{s}"] for s in (1, 2, 3)}

@@ -33,11 +33,11 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from conftest import SHARED_DIR  # noqa: E402
+from conftest import SHARED_DIR, fixture_model_config  # noqa: E402
 
 from ctmvs_jax import convert  # noqa: E402
 from ctmvs_jax import train as T  # noqa: E402
-from ctmvs_jax.config import CTMVSNetConfig, TrainConfig  # noqa: E402
+from ctmvs_jax.config import TrainConfig  # noqa: E402
 from ctmvs_jax.geometry import base_depth_interval, refined_depth_hypotheses  # noqa: E402
 from ctmvs_jax.losses import STAGE_NAMES, LossWeights, nearest_hypothesis_index  # noqa: E402
 from ctmvs_jax.model import CTMVSNet  # noqa: E402
@@ -143,10 +143,7 @@ def load_parity():
     with np.load(base_path) as base:
         state_dict = {k[len("state_dict/"):]: base[k] for k in base.files
                       if k.startswith("state_dict/")}
-    kwargs = meta["model_kwargs"]
-    config = CTMVSNetConfig(ndepths=tuple(kwargs["ndepths"]),
-                            depth_interval_ratios=tuple(kwargs["depth_interals_ratio"]),
-                            cost_base_channels=tuple(kwargs["cr_base_chs"]))
+    config = fixture_model_config(meta)
     model = CTMVSNet(config)
     images = data["inputs/imgs"]
     proj = {s: data[f"inputs/proj_matrices/{s}"] for s in STAGE_NAMES}
