@@ -89,11 +89,12 @@ def run_one(name: str, repeats: int, remat: bool, dtype: str, loss: str, cache: 
     host = jax.tree.map(lambda x: x[0], batch)
     inputs = (host["images"], host["proj_matrices"], host["depth_values"])
     model = CTMVSNet(config)
-    variables = T.init_variables(model, *inputs)
+    variables = T.init_variables(model, *inputs, keep_compiled=False)  # as train.py
     frozen = T.unused_parameters(model, variables, *inputs)
     steps = T.build_step_functions(config, train_config, 1000, frozen)
     state = T.replicate(T.create_train_state(variables, steps.tx))
     del variables
+    jax.clear_caches()  # as train.py's set-up (ctmvs_jax.train.setup_training) does
     start = time.perf_counter()
     state, metrics, _ = steps.train_step(state, batch)
     jax.block_until_ready(metrics)

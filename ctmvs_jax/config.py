@@ -36,6 +36,14 @@ class CTMVSNetConfig:
       bn_eps: BatchNorm epsilon.
       dtype: compute dtype ("float32" or "bfloat16"); parameters stay float32.
       remat_cost_regularizer: wrap the 3D U-Nets in ``jax.checkpoint`` to save memory.
+      remat_feature_heads: recompute FeatureNet's deformable heads (DCN offsets, bilinear tables,
+        BatchNorm activations) in the backward pass instead of keeping them: they are the
+        largest full-resolution activations of the training step.
+      remat_view_costs: recompute each source view's warped features and weighted squared
+        difference in the backward pass, so training memory does not grow with the number of
+        views (the fold's carry is the only per-stage volume kept).
+      (The remat options change memory and time of training only; values and gradients are the
+      same, and inference ignores them.)
     """
 
     ndepths: tuple[int, ...] = (48, 32, 8)
@@ -56,6 +64,8 @@ class CTMVSNetConfig:
     bn_eps: float = 1e-5
     dtype: str = "float32"
     remat_cost_regularizer: bool = False
+    remat_feature_heads: bool = True
+    remat_view_costs: bool = True
 
     def __post_init__(self):
         n = len(self.ndepths)

@@ -30,6 +30,8 @@ class SourceViewCost(nn.Module):
     ``__call__(accum [B, D, H, W, C], src_features [B, H, W, C], src_proj [B, 4, 4],
     ref_features [B, H, W, C], ref_proj [B, 4, 4], hypotheses [B, D, H, W])
     -> (accum + (w + 1) * (ref - warped)^2, None)``. Submodules ``w_net_0``, ``w_net_1``.
+    ``remat``: recompute the view's term in the backward pass instead of keeping its warped
+    volume and weight-net activations (under ``nn.scan`` these would be stacked over views).
     """
 
     train: bool = False
@@ -37,20 +39,27 @@ class SourceViewCost(nn.Module):
     bn_eps: float = 1e-5
     axis_name: str | None = None
     dtype: Any = jnp.float32
+    remat: bool = False
 
     @nn.compact
     def __call__(self, accum, src_features, src_proj, ref_features, ref_proj, hypotheses):
+        term = nn.remat(SourceViewCost._view_term) if self.remat else SourceViewCost._view_term
+        return accum + term(self, src_features, src_proj, ref_features, ref_proj, hypotheses), None
+
+    def _view_term(self, src_features, src_proj, ref_features, ref_proj, hypotheses):
+        """``(w + 1) * (ref - warped)^2``, ``[B, D, H, W, C]``."""
         warped = warp_features(src_features, src_proj, ref_proj, hypotheses)
         sq_diff = jnp.square(ref_features[:, None] - warped)
         block = lambda name: ConvBnReLU(1, 1, 1, 0, ndim=3, bn_decay=self.bn_decay,
                                         bn_eps=self.bn_eps, axis_name=self.axis_name,
                                         dtype=self.dtype, name=name)
         weight = block("w_net_1")(block("w_net_0")(sq_diff, self.train), self.train)
-        return accum + (weight + 1) * sq_diff, None
+        return (weight + 1) * sq_diff
 
 
 def build_cost_volume(module_name: str, ref_features, src_features, ref_proj, src_proj,
-                      hypotheses, *, train, initializing, bn_decay, bn_eps, axis_name, dtype):
+                      hypotheses, *, train, initializing, bn_decay, bn_eps, axis_name, dtype,
+                      remat=False):
     """Fold :class:`SourceViewCost` over the source views (call inside a compact module, passing
     its ``is_initializing()``).
 
@@ -58,6 +67,8 @@ def build_cost_volume(module_name: str, ref_features, src_features, ref_proj, sr
       ref_features: ``[B, H, W, C]``; src_features: ``[B, N-1, H, W, C]``.
       ref_proj: ``[B, 4, 4]``; src_proj: ``[B, N-1, 4, 4]`` composed projections.
       hypotheses: ``[B, D, H, W]``.
+      remat: in training, recompute each view's term in the backward pass
+        (:class:`SourceViewCost`).
     Returns:
       ``[B, D, H, W, C]`` cost volume.
     """
@@ -76,7 +87,7 @@ def build_cost_volume(module_name: str, ref_features, src_features, ref_proj, sr
                       variable_carry="batch_stats" if train else (),
                       split_rngs={"params": False},
                       in_axes=(0, 0, nn.broadcast, nn.broadcast, nn.broadcast))
-    step = scanned(train, bn_decay, bn_eps, axis_name, dtype, name=module_name)
+    step = scanned(train, bn_decay, bn_eps, axis_name, dtype, remat and train, name=module_name)
     accum, _ = step(accum, jnp.moveaxis(src_features, 1, 0), jnp.moveaxis(src_proj, 1, 0),
                     ref_features, ref_proj, hypotheses)
     return accum / num_src
@@ -132,13 +143,15 @@ class DepthNet(nn.Module):
     Called once per stage (the same instance, so the official ``DepthNet.*`` names hold):
     ``__call__(stage, features [B, N, H, W, C], proj [B, N, 4, 4], hypotheses [B, D, H, W],
     prev_raw_cost [B, D', H/2, W/2, C'] | None, train) -> (raw_cost [B, D, H, W, C],
-    regulariser_input [B, D, H, W, C or C + 2])``.
+    regulariser_input [B, D, H, W, C or C + 2])``. ``remat_view_costs``: see
+    :func:`build_cost_volume`.
     """
 
     bn_decay: float = 0.9
     bn_eps: float = 1e-5
     axis_name: str | None = None
     dtype: Any = jnp.float32
+    remat_view_costs: bool = False
 
     @nn.compact
     def __call__(self, stage: int, features, proj, hypotheses, prev_raw_cost, train: bool):
@@ -146,7 +159,8 @@ class DepthNet(nn.Module):
                   dtype=self.dtype)
         raw_cost = build_cost_volume(f"weight_net_{stage}", features[:, 0], features[:, 1:],
                                      proj[:, 0], proj[:, 1:], hypotheses, train=train,
-                                     initializing=self.is_initializing(), **bn)
+                                     initializing=self.is_initializing(),
+                                     remat=self.remat_view_costs, **bn)
         if stage == 0:
             return raw_cost, raw_cost
         return raw_cost, DFGA(name="dfga", **bn)(prev_raw_cost, raw_cost, stage, train)

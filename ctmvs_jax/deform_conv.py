@@ -52,6 +52,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from ctmvs_jax.layers import Conv, add_dependency
+
 KERNEL_SIZE = 3
 NUM_TAPS = KERNEL_SIZE * KERNEL_SIZE
 PADDING = 1  # "same" padding of the 3x3 kernel (stride 1, dilation 1)
@@ -330,11 +332,12 @@ def _deform_rows_bwd(residuals, out_grad):
     out_grad = out_grad.astype(_F32)
     kernel_row_ids = jnp.arange(KERNEL_SIZE, dtype=jnp.int32)
 
-    def row_corner_dots(carry, kernel_row):
+    def row_corner_dots(all_dots, kernel_row):
         table = _row_table(inputs_flat, kernel_rows, kernel_row)
         dots = [jnp.where(inside, _dot_last_axis(_gather_rows(table, rows).astype(_F32), out_grad), 0.0)
                 for _, rows, inside, _, _ in _row_corners(sample_y, sample_x, kernel_row)]
-        return carry, jnp.stack(dots).reshape(KERNEL_SIZE, len(CORNERS), *out_grad.shape[:-1])
+        dots = jnp.stack(dots).reshape(KERNEL_SIZE, len(CORNERS), *out_grad.shape[:-1])
+        return lax.dynamic_update_index_in_dim(all_dots, dots, kernel_row, 0), None
 
     def row_scatter(inputs_grad, kernel_row):
         table_shape = (inputs_flat.shape[0] * KERNEL_SIZE, out_grad.shape[-1])
@@ -346,9 +349,13 @@ def _deform_rows_bwd(residuals, out_grad):
         inputs_grad = inputs_grad + jnp.dot(table_grad, kernel_rows[kernel_row].T).astype(_F32)
         return inputs_grad, jnp.dot(inputs_flat.T, table_grad)
 
-    _, corner_dots = lax.scan(row_corner_dots, (), kernel_row_ids)  # [3, 3, 4, B, H, W]
+    # The loops' full-size buffers are created from ``out_grad`` (add_dependency) so that XLA
+    # cannot allocate them early, while the backward passes of later layers still run.
+    dots_init = add_dependency(
+        jnp.zeros((KERNEL_SIZE, KERNEL_SIZE, len(CORNERS)) + out_grad.shape[:-1], _F32), out_grad)
+    corner_dots, _ = lax.scan(row_corner_dots, dots_init, kernel_row_ids)  # [3, 3, 4, B, H, W]
     inputs_grad, kernel_rows_grad = lax.scan(
-        row_scatter, jnp.zeros(inputs_flat.shape, _F32), kernel_row_ids)
+        row_scatter, add_dependency(jnp.zeros(inputs_flat.shape, _F32), out_grad), kernel_row_ids)
     corner_dots = corner_dots.reshape(NUM_TAPS, len(CORNERS), *out_grad.shape[:-1])
     dot_00, dot_01, dot_10, dot_11 = jnp.moveaxis(corner_dots, 1, 0)  # each [9, B, H, W]
     frac_y = sample_y - jnp.floor(sample_y)
@@ -448,7 +455,7 @@ class DeformConv2d(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         """``x`` ``[B, H, W, C_in]`` -> ``[B, H, W, features]`` in ``dtype``."""
         in_channels = x.shape[-1]
-        offset_mask = nn.Conv(
+        offset_mask = Conv(
             OFFSET_MASK_CHANNELS, (KERNEL_SIZE, KERNEL_SIZE), padding=((PADDING, PADDING),) * 2,
             use_bias=True, kernel_init=nn.initializers.zeros, bias_init=nn.initializers.zeros,
             dtype=self.dtype, param_dtype=self.param_dtype, name="conv_offset_mask")(x)

@@ -23,7 +23,8 @@ class FeatureNet(nn.Module):
     ``__call__(images [V, H, W, 3], train, groups) -> (stage1 [V, H/4, W/4, 4c],
     stage2 [V, H/2, W/2, 2c], stage3 [V, H, W, c])``. ``groups`` = number of views folded into
     the leading axis (each view is normalised separately in training, as the official per-view
-    calls).
+    calls). ``remat_heads``: recompute the deformable heads in the backward pass (training
+    memory; same values and gradients).
     """
 
     base_channels: int = 8
@@ -31,6 +32,7 @@ class FeatureNet(nn.Module):
     bn_eps: float = 1e-5
     axis_name: str | None = None
     dtype: Any = jnp.float32
+    remat_heads: bool = False
 
     def _conv(self, name, features, kernel, stride=1):
         return ConvBnReLU(features, kernel, stride, kernel // 2, ndim=2, bn_decay=self.bn_decay,
@@ -60,13 +62,16 @@ class FeatureNet(nn.Module):
         conv2 = self._conv("conv2_1", 4 * c, 3)(conv2, train, groups)
         conv2 = self._conv("conv2_2", 4 * c, 3)(conv2, train, groups)
 
-        stage1 = self._head("out1", conv2, 1, 4 * c, train, groups)
+        # (prefix, first_kernel, out_channels, train, groups) are static; argument 0 is the module.
+        head = (nn.remat(FeatureNet._head, static_argnums=(1, 3, 4, 5, 6)) if self.remat_heads
+                else FeatureNet._head)
+        stage1 = head(self, "out1", conv2, 1, 4 * c, train, groups)
         inner = upsample_nearest2x(conv2) + Conv(4 * c, (1, 1), dtype=self.dtype,
                                                      name="inner1")(conv1)
-        stage2 = self._head("out2", inner, 3, 2 * c, train, groups)
+        stage2 = head(self, "out2", inner, 3, 2 * c, train, groups)
         inner = upsample_nearest2x(inner) + Conv(4 * c, (1, 1), dtype=self.dtype,
                                                      name="inner2")(conv0)
-        stage3 = self._head("out3", inner, 3, c, train, groups)
+        stage3 = head(self, "out3", inner, 3, c, train, groups)
         return stage1, stage2, stage3
 
     def view_step(self, carry, view_images: jax.Array):

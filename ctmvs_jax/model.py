@@ -104,7 +104,8 @@ class CTMVSNet(nn.Module):
         view_major = jnp.swapaxes(images, 0, 1)  # [N, B, H, W, 3]
         if train or self.is_initializing():
             # Views folded view-major into the batch; one BatchNorm group per view.
-            pyramid = FeatureNet(cfg.feature_base_channels, name="feature", **bn)(
+            pyramid = FeatureNet(cfg.feature_base_channels, remat_heads=cfg.remat_feature_heads,
+                                 name="feature", **bn)(
                 view_major.reshape(views * batch, height, width, 3), train, views)
             pyramid = [f.reshape(views, batch, *f.shape[1:]) for f in pyramid]
         else:
@@ -122,7 +123,7 @@ class CTMVSNet(nn.Module):
 
         depth_values = jnp.asarray(depth_values, jnp.float32)
         interval = base_depth_interval(depth_values)
-        depth_net = DepthNet(name="DepthNet", **bn)
+        depth_net = DepthNet(remat_view_costs=cfg.remat_view_costs, name="DepthNet", **bn)
         outputs = {}
         prev_depth = prev_raw_cost = None
         for stage in range(cfg.num_stages):

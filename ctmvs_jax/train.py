@@ -185,27 +185,34 @@ def _shape_spec(x) -> jax.ShapeDtypeStruct:
     return jax.ShapeDtypeStruct(np.shape(x), jnp.result_type(x))
 
 
-@functools.lru_cache(maxsize=8)
-def _jitted_lazy_init(model: CTMVSNet, specs_key):
-    del specs_key  # part of the cache key only
-
+def _make_lazy_init(model: CTMVSNet):
     def init(key, images, proj, depth_values):
         return model.lazy_init(key, images, proj, depth_values)
 
     return jax.jit(init)
 
 
-def init_variables(model: CTMVSNet, images, proj_matrices, depth_values, seed: int = 0) -> dict:
+@functools.lru_cache(maxsize=8)
+def _jitted_lazy_init(model: CTMVSNet, specs_key):
+    del specs_key  # part of the cache key only
+    return _make_lazy_init(model)
+
+
+def init_variables(model: CTMVSNet, images, proj_matrices, depth_values, seed: int = 0,
+                   keep_compiled: bool = True) -> dict:
     """Fresh variables of ``model`` from the model's own initialisers (no forward computation).
 
     Only shapes of the inputs are used (arrays or ``jax.ShapeDtypeStruct``; parameter shapes do
     not depend on batch, views or image size). The key is XLA's ``rbg`` generator: compiling
     threefry for the model's ~370 parameter initialisers takes minutes on CPU.
+    ``keep_compiled``: cache the compiled initialiser for the next call (~12 s to compile on
+    2 CPU cores; it keeps ~0.16 GB resident); training, which initialises once, passes False.
     """
     specs = jax.tree.map(_shape_spec, (images, proj_matrices, depth_values))
     key = (jax.tree.structure(specs),
            tuple((s.shape, str(s.dtype)) for s in jax.tree.leaves(specs)))
-    variables = _jitted_lazy_init(model, key)(jax.random.key(seed, impl="rbg"), *specs)
+    init = _jitted_lazy_init(model, key) if keep_compiled else _make_lazy_init(model)
+    variables = init(jax.random.key(seed, impl="rbg"), *specs)
     return {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
 
 
@@ -737,13 +744,17 @@ def setup_training(config: Config) -> TrainingSetup:
 
     inputs = _example_inputs(train_set[0])
     init_model = CTMVSNet(config.model)
-    variables = init_variables(init_model, *inputs, seed=tcfg.seed)
+    variables = init_variables(init_model, *inputs, seed=tcfg.seed, keep_compiled=False)
     if tcfg.init_from:
         variables = restore_variables(tcfg.init_from, variables)
         logger.info("initialised the weights from %s", tcfg.init_from)
     frozen = unused_parameters(init_model, variables, *inputs)
     steps = build_step_functions(config.model, tcfg, train_pipe.steps_per_epoch, frozen)
     state = create_train_state(variables, steps.tx, tcfg.seed)
+    del variables
+    # Drop what set-up compiled and traced (initialiser, structure probes, replication): it
+    # would stay resident for the whole run (~0.15 GB). The train step compiles after this.
+    jax.clear_caches()
     return TrainingSetup(train_pipe, val_pipe, steps, state, frozen, total_iterations)
 
 

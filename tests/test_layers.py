@@ -66,6 +66,42 @@ def test_depth_folded_conv3d_equals_plain_conv(kernel_size, stride, padding):
         np.testing.assert_allclose(a, b, atol=1e-3, rtol=1e-5)
 
 
+def _lax_conv(x, kernel, strides, padding):
+    return jax.lax.conv_general_dilated(x, kernel, strides, padding,
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+@pytest.mark.parametrize("shape,kernel_size,out_channels,stride,padding", [
+    ((3, 9, 11, 8), 3, 27, 1, (1, 1)),    # DCN offset conv: window loop (C_in <= 2 C_out)
+    ((2, 8, 10, 40), 3, 8, 1, (1, 1)),    # shifted output gradient, one tap at a time
+    ((2, 8, 10, 96), 3, 8, 1, (1, 1)),    # shifted output gradients concatenated: one product
+    ((1, 6, 7, 48), 2, 8, 1, (1, 0)),     # a DFGA sub-pixel phase (asymmetric padding)
+    ((3, 10, 12, 6), 5, 16, 2, (2, 2)),   # FeatureNet's stride-2 5x5
+    ((2, 8, 12, 12), 4, 6, 4, (0, 0)),    # AMT patch embedding (stride = kernel)
+    ((2, 9, 11, 5), 1, 7, 1, (0, 0)),     # 1x1
+])
+def test_conv_nd_dot_kernel_gradient_equals_autodiff(shape, kernel_size, out_channels, stride,
+                                                     padding):
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(rng.normal(size=shape), jnp.float32)
+    kernel = jnp.asarray(rng.normal(size=(kernel_size, kernel_size, shape[-1], out_channels)),
+                         jnp.float32)
+    strides, pads = (stride, stride), [padding, padding]
+    ours = conv_nd(x, kernel, strides, pads, weight_grad="dot")
+    ref = _lax_conv(x, kernel, strides, pads)
+    np.testing.assert_array_equal(ours, ref)  # same forward op
+    cotangent = jnp.asarray(rng.normal(size=ref.shape), jnp.float32)
+    ours_grads = jax.grad(lambda x, k: jnp.sum(conv_nd(x, k, strides, pads) * cotangent),
+                          argnums=(0, 1))(x, kernel)
+    ref_grads = jax.grad(lambda x, k: jnp.sum(_lax_conv(x, k, strides, pads) * cotangent),
+                         argnums=(0, 1))(x, kernel)
+    np.testing.assert_array_equal(ours_grads[0], ref_grads[0])  # input gradient: XLA's own
+    scale = float(jnp.max(jnp.abs(ref_grads[1])))
+    np.testing.assert_allclose(ours_grads[1], ref_grads[1], atol=1e-5 * scale, rtol=1e-5)
+    with pytest.raises(ValueError, match="weight_grad"):
+        conv_nd(x, kernel, strides, pads, weight_grad="fast")
+
+
 def test_subpixel_rejects_unsupported_geometry():
     with pytest.raises(ValueError, match="output size"):
         conv_transpose_subpixel(jnp.zeros((1, 4, 4, 1)), jnp.zeros((3, 3, 1, 1)), 2, 1, 0)
