@@ -1,5 +1,8 @@
 """Model benchmark: inference forward time and peak memory at three sizes, and one training step.
 
+The training step (``train-3-128-160``) is the library's pmapped train step with the CE loss (the
+official timing's), measured by ``bench_train.run_one``.
+
 Prints one JSON object per line (machine-readable), e.g.::
 
     {"bench": "forward", "views": 3, "height": 128, "width": 160, "median_s": ..., "runs_s": [...],
@@ -90,43 +93,26 @@ def reset_peak_rss() -> bool:
 
 def run_one(name: str, repeats: int, remat: bool) -> dict:
     import jax
-    import jax.numpy as jnp
     import numpy as np
-    import optax
 
     from ctmvs_jax.config import CTMVSNetConfig
-    from ctmvs_jax.losses import cross_entropy_loss
     from ctmvs_jax.model import CTMVSNet
 
     kind, views, height, width = CONFIGS[name]
+    if kind == "train":
+        # The library's own pmapped train step (CE loss, as the official timing), measured by
+        # bench_train (one implementation of the training benchmark).
+        import tempfile
+
+        from bench_train import run_one as run_train_step
+
+        with tempfile.TemporaryDirectory(prefix="bench_model_cache_") as cache:
+            return run_train_step(name.split("-", 1)[1], repeats, remat, "float32", "ce", cache)
     model = CTMVSNet(CTMVSNetConfig(remat_cost_regularizer=remat))
     images, proj, depth_values = synthetic_inputs(views, height, width)
     variables = jax.jit(model.init)(jax.random.PRNGKey(0), images, proj, depth_values)
-
-    if kind == "forward":
-        step = jax.jit(lambda v, i, p, d: model.apply(v, i, p, d)["depth"])
-        args = (variables, images, proj, depth_values)
-    else:
-        optimizer = optax.chain(optax.add_decayed_weights(1e-4), optax.adam(1e-3))
-        opt_state = optimizer.init(variables["params"])
-        gt = {s: jnp.full((1, height // f, width // f), 650.0) for s, f in ((1, 4), (2, 2), (3, 1))}
-
-        def loss_fn(params, batch_stats):
-            out, state = model.apply({"params": params, "batch_stats": batch_stats}, images, proj,
-                                     depth_values, train=True, mutable=["batch_stats"])
-            loss = sum(2.0 * cross_entropy_loss(out[f"stage{s}"]["prob_volume"], gt[s],
-                                                jnp.ones_like(gt[s]), out[f"stage{s}"]["depth_values"])
-                       for s in (1, 2, 3))
-            return loss, state["batch_stats"]
-
-        @jax.jit
-        def train_step(params, batch_stats, opt_state):
-            (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch_stats)
-            updates, opt_state = optimizer.update(grads, opt_state, params)
-            return optax.apply_updates(params, updates), batch_stats, opt_state, loss
-
-        step = train_step
-        args = (variables["params"], variables["batch_stats"], opt_state)
+    step = jax.jit(lambda v, i, p, d: model.apply(v, i, p, d)["depth"])
+    args = (variables, images, proj, depth_values)
 
     start = time.perf_counter()
     jax.block_until_ready(step(*args))

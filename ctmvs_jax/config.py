@@ -35,7 +35,9 @@ class CTMVSNetConfig:
       bn_momentum: Flax BatchNorm decay (PyTorch momentum 0.1).
       bn_eps: BatchNorm epsilon.
       dtype: compute dtype ("float32" or "bfloat16"); parameters stay float32.
-      remat_cost_regularizer: wrap the 3D U-Nets in ``jax.checkpoint`` to save memory.
+      remat_cost_regularizer: wrap the 3D U-Nets in ``jax.checkpoint`` to save memory. On
+        XLA:CPU it saves little (13.6 -> 13.3 GB, 4 % slower, N=5 at 512x640): XLA:CPU drops
+        the optimisation barriers that keep a recomputation in the backward pass.
       remat_feature_heads: recompute FeatureNet's deformable heads (DCN offsets, bilinear tables,
         BatchNorm activations) in the backward pass instead of keeping them: they are the
         largest full-resolution activations of the training step.

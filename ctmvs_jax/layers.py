@@ -55,7 +55,7 @@ def conv_nd(x: jax.Array, kernel: jax.Array, strides: Sequence[int],
 
     ``weight_grad="dot"`` (2D only): same forward and input gradient, but the kernel gradient is
     computed by :func:`conv2d_kernel_grad` (matrix products) instead of XLA's transposed
-    convolution, which XLA:CPU runs 3-5x slower when the batch is small (it uses the batch as the
+    convolution, which XLA:CPU runs 4-9x slower when the batch is small (it uses the batch as the
     feature dimension: 1-5 images here). ``"xla"``: plain autodiff.
     """
     if weight_grad not in ("dot", "xla"):
