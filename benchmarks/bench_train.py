@@ -94,7 +94,6 @@ def run_one(name: str, repeats: int, remat: bool, dtype: str, loss: str, cache: 
     steps = T.build_step_functions(config, train_config, 1000, frozen)
     state = T.replicate(T.create_train_state(variables, steps.tx))
     del variables
-    jax.clear_caches()  # as train.py's set-up (ctmvs_jax.train.setup_training) does
     start = time.perf_counter()
     state, metrics, _ = steps.train_step(state, batch)
     jax.block_until_ready(metrics)

@@ -751,10 +751,6 @@ def setup_training(config: Config) -> TrainingSetup:
     frozen = unused_parameters(init_model, variables, *inputs)
     steps = build_step_functions(config.model, tcfg, train_pipe.steps_per_epoch, frozen)
     state = create_train_state(variables, steps.tx, tcfg.seed)
-    del variables
-    # Drop what set-up compiled and traced (initialiser, structure probes, replication): it
-    # would stay resident for the whole run (~0.15 GB). The train step compiles after this.
-    jax.clear_caches()
     return TrainingSetup(train_pipe, val_pipe, steps, state, frozen, total_iterations)
 
 
