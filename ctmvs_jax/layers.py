@@ -340,27 +340,15 @@ def _conv_transpose_phases(x, kernel, stride, padding):
 
 
 def _conv_transpose_kernel_grad_2d(x, out_grad, kernel, stride, padding):
-    """``dW[k] = sum_m x[m]^T dy[s * m + k - p]`` tap by tap, straight into one kernel-sized
+    """``dW[k] = sum_m x[m]^T dy[s * m + k - p]``: the kernel gradient of a stride-``s``
+    convolution of the output gradient (padded by ``p`` low, ``k`` high) against ``x``, i.e.
+    :func:`conv2d_kernel_grad` with the operands' roles swapped, straight into one kernel-sized
     array (autodiff of the phase convolutions would scatter per-phase gradients into zero-filled
     kernel-sized buffers: 4 x 48 MB for the stage-2 DFGA deconvolution)."""
     kernel_size = kernel.shape[0]
-    batch, height, width, in_channels = x.shape
-    out_channels = out_grad.shape[-1]
-    # Output row s*m + k - p for input row m and tap k; pad so every index is in range.
-    padded = jnp.pad(out_grad, ((0, 0), (padding, kernel_size), (padding, kernel_size), (0, 0)))
-    x_rows = x.reshape(-1, in_channels)
-
-    def tap_grad(tap):
-        ky, kx = tap // kernel_size, tap % kernel_size
-        window = jax.lax.dynamic_slice(
-            padded, (0, ky, kx, 0),
-            (batch, stride * (height - 1) + 1, stride * (width - 1) + 1, out_channels))
-        window = window[:, ::stride, ::stride].reshape(-1, out_channels)
-        return jax.lax.dot_general(x_rows, window, (((0,), (0,)), ((), ())),
-                                   preferred_element_type=jnp.float32)
-
-    taps = jax.lax.map(tap_grad, jnp.arange(kernel_size * kernel_size))
-    return taps.reshape(kernel_size, kernel_size, in_channels, out_channels)
+    pads = ((padding, kernel_size), (padding, kernel_size))
+    swapped = conv2d_kernel_grad(out_grad, x, (kernel_size, kernel_size), (stride, stride), pads)
+    return swapped.transpose(0, 1, 3, 2)  # [k, k, C_out, C_in] -> [k, k, C_in, C_out]
 
 
 _conv_transpose_phases_2d = _with_scheduled_vjp(_conv_transpose_phases,
