@@ -15,8 +15,9 @@ Variants (all exact; only the last is ``ctmvs_jax.deform_conv.deform_conv2d``):
   ``[B, H, W, 9, 4, C_out]`` projected rows, weighted sum; autodiff.
 * ``unrolled36_custom_vjp``: forward = one unrolled sum of the 36 (tap, corner) gathers (one
   fused loop when it is the jit output, but XLA fuses it into the loss reduction and then
-  materialises every gather); backward = the library's scan backward.
-* ``scan_autodiff``: the library forward (scan over taps) with plain JAX autodiff.
+  materialises every gather); backward = the 9-tap table's scan backward (below).
+* ``scan_autodiff``: the 9-tap projected table (``project_taps``, kept here: the library forms
+  it one kernel row at a time) sampled in a scan over kernel rows, with plain JAX autodiff.
 * ``scan_custom_vjp``: the library forward and hand-written scan backward (``deform_conv2d``).
 
   python benchmarks/bench_dcn.py [--repeats 5] [--variants a,b] [--no-large]
@@ -44,6 +45,107 @@ SIZES = ((3, 128, 160, 32, 8), (3, 64, 80, 32, 16), (3, 32, 40, 32, 32))
 LARGE_SIZE = (5, 512, 640, 32, 8)  # forward only: full-resolution FPN head, B*N = 5 views
 LARGE_VARIANTS = ("scan_custom_vjp",)  # the batched ones would need 2-8 GB of temporaries
 MAX_OFFSET_PX = 2.5  # offsets uniform in [-2.5, 2.5] px: some samples leave the image
+
+
+# ------------------------------------------------------------- the 9-tap table forms (bench only)
+
+
+@jax.custom_vjp
+def _sample_projected(table, sample_y, sample_x, mask):
+    """Masked bilinear sampling of the projected table, summed over taps.
+
+    Args:
+      table: ``[B*H*W*9, C_out]``, row ``pixel * 9 + k`` = ``inputs[pixel] @ kernel[k]``.
+      sample_y, sample_x: ``[9, B, H, W]`` float32 coordinates (tap-major).
+      mask: ``[9, B, H, W]`` float32.
+
+    Returns:
+      ``[B, H, W, C_out]`` float32: ``sum_k mask_k * bilinear(table[:, k])(sample_k)``.
+    """
+    _, batch, height, width = sample_y.shape
+
+    def add_kernel_row(out, kernel_row):
+        for kernel_col in range(dcn.KERNEL_SIZE):
+            tap = kernel_row * dcn.KERNEL_SIZE + kernel_col
+            for row_step, col_step in dcn.CORNERS:
+                rows, inside, weight = dcn.corner_term(sample_y, sample_x, tap, row_step, col_step)
+                corner_weight = jnp.where(inside, weight * mask[tap], 0.0)
+                out = out + dcn.gather_rows(table, rows).astype(jnp.float32) * corner_weight[..., None]
+        return out, None
+
+    # A loop over the 3 kernel rows (12 gathers per step), not one fused 36-gather sum: the
+    # loop carry is always materialised, so XLA cannot fuse the sum into a consumer reduction
+    # (e.g. BatchNorm statistics), which would materialise every gather separately (~6x slower).
+    out = jnp.zeros((batch, height, width, table.shape[1]), jnp.float32)
+    out, _ = jax.lax.scan(add_kernel_row, out, jnp.arange(dcn.KERNEL_SIZE, dtype=jnp.int32))
+    return out
+
+
+def _sample_projected_fwd(table, sample_y, sample_x, mask):
+    return _sample_projected(table, sample_y, sample_x, mask), (table, sample_y, sample_x, mask)
+
+
+def _sample_projected_bwd(residuals, out_grad):
+    """Table gradient by in-place scatter-add; coordinate / mask gradients from corner dots.
+
+    With ``d_c = <table[row_c], out_grad>`` for the 4 corners (0 when outside) and the
+    fractions ``fy, fx``: ``d mask = sum_c w_c d_c``,
+    ``d y = mask * ((1 - fx)(d_10 - d_00) + fx (d_11 - d_01))`` and symmetrically for ``x``.
+    The dot products and the scatter-adds are two independent scans over the taps, so XLA runs
+    them concurrently (each is a single-threaded loop on XLA:CPU).
+    """
+    table, sample_y, sample_x, mask = residuals
+    out_grad = out_grad.astype(jnp.float32)
+    taps = jnp.arange(dcn.NUM_TAPS, dtype=jnp.int32)
+
+    def tap_corner_dots(carry, tap):
+        dots = []
+        for row_step, col_step in dcn.CORNERS:
+            rows, inside, _ = dcn.corner_term(sample_y, sample_x, tap, row_step, col_step)
+            corner_dot = dcn.dot_last_axis(dcn.gather_rows(table, rows).astype(jnp.float32), out_grad)
+            dots.append(jnp.where(inside, corner_dot, 0.0))
+        return carry, jnp.stack(dots)
+
+    def scatter_tap(table_grad, tap):
+        for row_step, col_step in dcn.CORNERS:
+            rows, inside, weight = dcn.corner_term(sample_y, sample_x, tap, row_step, col_step)
+            updates = jnp.where(inside, weight * mask[tap], 0.0)[..., None] * out_grad
+            table_grad = dcn.scatter_add_rows(table_grad, rows, updates)
+        return table_grad, None
+
+    _, corner_dots = jax.lax.scan(tap_corner_dots, (), taps)  # [9, 4, B, H, W]
+    table_grad, _ = jax.lax.scan(scatter_tap, jnp.zeros(table.shape, jnp.float32), taps)
+    dot_00, dot_01, dot_10, dot_11 = jnp.moveaxis(corner_dots, 1, 0)  # each [9, B, H, W]
+    frac_y = sample_y - jnp.floor(sample_y)
+    frac_x = sample_x - jnp.floor(sample_x)
+    mask_grad = ((1 - frac_y) * ((1 - frac_x) * dot_00 + frac_x * dot_01)
+                 + frac_y * ((1 - frac_x) * dot_10 + frac_x * dot_11))
+    y_grad = mask * ((1 - frac_x) * (dot_10 - dot_00) + frac_x * (dot_11 - dot_01))
+    x_grad = mask * ((1 - frac_y) * (dot_01 - dot_00) + frac_y * (dot_11 - dot_10))
+    return table_grad.astype(table.dtype), y_grad, x_grad, mask_grad
+
+
+_sample_projected.defvjp(_sample_projected_fwd, _sample_projected_bwd)
+
+
+def project_taps(inputs: jax.Array, kernel: jax.Array) -> jax.Array:
+    """The per-tap projections ``inputs @ kernel[k]`` as a row table.
+
+    Args:
+      inputs: ``[B, H, W, C_in]``.
+      kernel: ``[3, 3, C_in, C_out]``.
+
+    Returns:
+      ``[B*H*W*9, C_out]`` with row ``pixel * 9 + k`` = ``inputs[pixel] @ kernel[k // 3, k % 3]``.
+    """
+    in_channels, out_channels = kernel.shape[2:]
+    taps_kernel = kernel.reshape(dcn.NUM_TAPS, in_channels, out_channels).transpose(1, 0, 2)
+    projected = jnp.dot(inputs.reshape(-1, in_channels),
+                        taps_kernel.reshape(in_channels, dcn.NUM_TAPS * out_channels).astype(inputs.dtype))
+    return projected.reshape(-1, out_channels)
+
+
+# ------------------------------------------------------------- variants
 
 
 def _bilinear_rows_and_weights(offsets, mask, height, width):
@@ -78,14 +180,14 @@ def batched_project_first(inputs, offsets, mask, kernel, bias):
     _, height, width, _ = inputs.shape
     rows, weights = _bilinear_rows_and_weights(offsets, mask, height, width)
     table_rows = rows * dcn.NUM_TAPS + jnp.arange(dcn.NUM_TAPS, dtype=jnp.int32)[:, None]
-    corners = jnp.take(dcn.project_taps(inputs, kernel), table_rows, axis=0)  # [B,H,W,9,4,C_out]
+    corners = jnp.take(project_taps(inputs, kernel), table_rows, axis=0)  # [B,H,W,9,4,C_out]
     return (corners * weights[..., None]).sum((-3, -2)) + bias
 
 
 def _sample_args(inputs, offsets, mask, kernel):
     sample_y, sample_x = dcn.tap_sample_coordinates(offsets)
-    return (dcn.project_taps(inputs, kernel), dcn._tap_major(sample_y), dcn._tap_major(sample_x),
-            dcn._tap_major(mask))
+    return (project_taps(inputs, kernel), dcn.tap_major(sample_y), dcn.tap_major(sample_x),
+            dcn.tap_major(mask))
 
 
 @jax.custom_vjp
@@ -93,13 +195,13 @@ def _sample_unrolled36(table, sample_y, sample_x, mask):
     out = 0.0
     for tap in range(dcn.NUM_TAPS):
         for row_step, col_step in dcn.CORNERS:
-            rows, inside, weight = dcn._corner_term(sample_y, sample_x, tap, row_step, col_step)
+            rows, inside, weight = dcn.corner_term(sample_y, sample_x, tap, row_step, col_step)
             corner_weight = jnp.where(inside, weight * mask[tap], 0.0)
-            out = out + dcn._gather_rows(table, rows) * corner_weight[..., None]
+            out = out + dcn.gather_rows(table, rows) * corner_weight[..., None]
     return out
 
 
-_sample_unrolled36.defvjp(lambda *args: (_sample_unrolled36(*args), args), dcn._sample_projected_bwd)
+_sample_unrolled36.defvjp(lambda *args: (_sample_unrolled36(*args), args), _sample_projected_bwd)
 
 
 def unrolled36_custom_vjp(inputs, offsets, mask, kernel, bias):
@@ -107,7 +209,7 @@ def unrolled36_custom_vjp(inputs, offsets, mask, kernel, bias):
 
 
 def scan_autodiff(inputs, offsets, mask, kernel, bias):
-    return dcn._sample_projected.fun(*_sample_args(inputs, offsets, mask, kernel)) + bias
+    return _sample_projected.fun(*_sample_args(inputs, offsets, mask, kernel)) + bias
 
 
 VARIANTS = {

@@ -49,21 +49,22 @@ def _oracle(data_root: Path, out_dir: Path, scan: str, fusion_config, views: int
     """Fusion + metrics of the GT depth maps (confidence 1) in the layout inference wrote."""
     import numpy as np
 
-    from ctmvs_jax import inference
     from ctmvs_jax.data import io as mvs_io
+    from ctmvs_jax.evaluation import dtu_scan_number, evaluate_dtu_scan, fuse_scene, ply_name_for
+    from ctmvs_jax.scene_outputs import write_pfm_atomic
 
     scan_dir = out_dir / "oracle" / scan
     shutil.copytree(out_dir / scan, scan_dir, ignore=shutil.ignore_patterns("mask", "*.png"))
     for view in range(views):
         gt = mvs_io.read_pfm(data_root / scan / "depth_gt" / f"{view:08d}.pfm")[0]
-        inference.write_pfm_atomic(scan_dir / "depth_est" / f"{view:08d}.pfm", gt)
-        inference.write_pfm_atomic(scan_dir / "confidence" / f"{view:08d}.pfm", np.ones_like(gt))
-    ply = out_dir / "oracle" / inference.ply_name_for(scan, "dtu")
+        write_pfm_atomic(scan_dir / "depth_est" / f"{view:08d}.pfm", gt)
+        write_pfm_atomic(scan_dir / "confidence" / f"{view:08d}.pfm", np.ones_like(gt))
+    ply = out_dir / "oracle" / ply_name_for(scan, "dtu")
     start = time.perf_counter()
-    result = inference.fuse_scene(scan_dir, data_root / scan / "pair.txt", fusion_config, ply)
+    result = fuse_scene(scan_dir, data_root / scan / "pair.txt", fusion_config, ply)
     fusion_s = time.perf_counter() - start
     start = time.perf_counter()
-    metrics = inference.evaluate_dtu_scan(ply, inference.dtu_scan_number(scan), data_root)
+    metrics = evaluate_dtu_scan(ply, dtu_scan_number(scan), data_root)
     return {"fusion_s": round(fusion_s, 2), "metrics_s": round(time.perf_counter() - start, 2),
             "points": result.summary["total_points"], "accuracy": metrics["accuracy"],
             "completeness": metrics["completeness"]}
@@ -89,7 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-previews", action="store_true")
     parser.add_argument("--work", type=Path,
                         help="working folder (default: a temp folder, removed)")
-    parser.add_argument("overrides", nargs="*", help="model.* / data.* / fusion.* overrides")
+    parser.add_argument("overrides", nargs="*",
+                        help="section.field=value overrides (ctmvs_jax.overrides)")
     args = parser.parse_args(argv)
 
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_eval_"))
@@ -98,22 +100,24 @@ def main(argv: list[str] | None = None) -> int:
 
     import jax
 
-    import eval as eval_cli
-    from ctmvs_jax import inference
-    from ctmvs_jax.config import apply_overrides, get_preset
+    from ctmvs_jax import weights
+    from ctmvs_jax.config import fusion_preset, get_preset
+    from ctmvs_jax.evaluation import run_evaluation
+    from ctmvs_jax.overrides import apply_overrides
 
-    config_overrides, fusion_overrides = eval_cli.split_overrides(list(args.overrides))
-    config = apply_overrides(get_preset("dtu"), config_overrides)
+    config = get_preset("dtu")  # as eval.py --preset dtu [--fusion M] --set ...
+    if args.fusion:
+        config = dataclasses.replace(config, fusion=fusion_preset(args.fusion, "dtu"))
+    config = apply_overrides(config, list(args.overrides))
     config = dataclasses.replace(config, data=dataclasses.replace(config.data, root=str(data_root)))
-    fusion_config = eval_cli.fusion_config_for("dtu", "dtu", args.fusion, fusion_overrides)
+    fusion_config = config.fusion
     start = time.perf_counter()
-    variables = (inference.load_variables(args.checkpoint, config.model) if args.checkpoint
-                 else inference.random_variables(config.model, seed=0))
+    variables = (weights.load_variables(args.checkpoint, config.model) if args.checkpoint
+                 else weights.random_variables(config.model, seed=0))
     load_s = time.perf_counter() - start
     scan = f"scan{args.seed}"
-    summary = inference.run_evaluation(config, out_dir, variables=variables,
-                                       fusion_config=fusion_config, scans=[scan],
-                                       previews=not args.no_previews, progress=False)
+    summary = run_evaluation(config, out_dir, variables=variables, fusion_config=fusion_config,
+                             scans=[scan], previews=not args.no_previews, progress=False)
     record = summary["per_scan"][scan]
     inf = record["inference"]
     metrics_s = record.get("metrics_seconds", 0.0)

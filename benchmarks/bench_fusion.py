@@ -30,7 +30,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import jax  # noqa: E402
 import trimesh  # noqa: E402,F401  (imported up front so write_ply timings exclude it)
 
-from ctmvs_jax import fusion, metrics  # noqa: E402
+from ctmvs_jax import fusion, metrics, ply  # noqa: E402
 
 SPHERES = ((0.0, 0.0, 60.0, 60.0), (110.0, -50.0, 40.0, 40.0), (-90.0, 70.0, 30.0, 30.0),
            (40.0, 110.0, 25.0, 25.0))
@@ -124,8 +124,8 @@ def main():
         (result, entry["fuse_cold_s"], _) = timed(fusion.fuse, *inputs, method=method)
         (result, entry["fuse_warm_s"], entry["fuse_warm_cpu_s"]) = timed(fusion.fuse, *inputs, method=method)
         entry["points"] = int(len(result.points))
-        ply = os.path.join(args.out, f"{method}.ply")
-        (_, entry["write_ply_s"], entry["write_ply_cpu_s"]) = timed(fusion.write_ply, ply, result.points, result.colors)
+        ply_path = os.path.join(args.out, f"{method}.ply")
+        (_, entry["write_ply_s"], entry["write_ply_cpu_s"]) = timed(ply.write_ply, ply_path, result.points, result.colors)
         (ev, entry["dtu_eval_s"], entry["dtu_eval_cpu_s"]) = timed(metrics.dtu_evaluate, result.points, scene["gt"], min_dist=0.2)
         entry.update(accuracy=round(ev["accuracy"], 4), completeness=round(ev["completeness"], 4),
                      overall=round(ev["overall"], 4), reduced_points=ev["n_reduced"])

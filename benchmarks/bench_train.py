@@ -32,6 +32,8 @@ import sys
 import tempfile
 import time
 
+from bench_common import peak_memory_gb, reset_peak_rss, synthetic_inputs  # benchmarks/ is on sys.path
+
 CONFIGS = {
     "3-128-160": (3, 128, 160),
     "5-256-320": (5, 256, 320),
@@ -43,11 +45,10 @@ SCENE_DEPTH = 650.0
 
 
 def synthetic_batch(views: int, height: int, width: int) -> dict:
-    """A batch of one sample (leading device axis of 1): ``bench_model``'s images and camera rig
-    plus a fronto-parallel GT plane at every stage (reference and source views, for the FM loss)."""
+    """A batch of one sample (leading device axis of 1): ``bench_common.synthetic_inputs``'
+    images and rig plus a fronto-parallel GT plane at every stage (reference and source views,
+    for the FM loss)."""
     import numpy as np
-
-    from bench_model import synthetic_inputs  # noqa: E402 (benchmarks/ is on sys.path)
 
     images, proj, depth_values = synthetic_inputs(views, height, width, NUM_DEPTH)
     sample = {"images": images, "proj_matrices": proj, "depth_values": depth_values,
@@ -77,21 +78,21 @@ def run_one(name: str, repeats: int, remat: bool, dtype: str, loss: str, cache: 
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    from bench_model import peak_memory_gb, reset_peak_rss
     from ctmvs_jax import train as T
-    from ctmvs_jax.config import CTMVSNetConfig, TrainConfig
+    from ctmvs_jax.config import CTMVSNetConfig, LossConfig, OptimConfig
     from ctmvs_jax.model import CTMVSNet
+    from ctmvs_jax.weights import init_variables
 
     views, height, width = CONFIGS[name]
     config = CTMVSNetConfig(remat_cost_regularizer=remat, dtype=dtype)
-    train_config = TrainConfig(fm_weight=0.0 if loss == "ce" else TrainConfig().fm_weight)
+    loss_config = LossConfig(fm_weight=0.0 if loss == "ce" else LossConfig().fm_weight)
     batch = synthetic_batch(views, height, width)
     host = jax.tree.map(lambda x: x[0], batch)
     inputs = (host["images"], host["proj_matrices"], host["depth_values"])
     model = CTMVSNet(config)
-    variables = T.init_variables(model, *inputs, keep_compiled=False)  # as train.py
+    variables = init_variables(model, *inputs, keep_compiled=False)  # as train.py
     frozen = T.unused_parameters(model, variables, *inputs)
-    steps = T.build_step_functions(config, train_config, 1000, frozen)
+    steps = T.build_step_functions(config, OptimConfig(), loss_config, 1000, frozen)
     state = T.replicate(T.create_train_state(variables, steps.tx))
     del variables
     start = time.perf_counter()

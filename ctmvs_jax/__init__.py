@@ -12,9 +12,19 @@ Building blocks (pure functions and Flax linen modules, channels-last internally
 - :mod:`ctmvs_jax.unet3d`: the 3D U-Net cost regulariser.
 - :mod:`ctmvs_jax.model`: the ``CTMVSNet`` cascade.
 - :mod:`ctmvs_jax.losses`: CE and the paper's FM loss (functional, batched, masked).
-- :mod:`ctmvs_jax.convert`: official PyTorch weights in and out.
-- :mod:`ctmvs_jax.train`, :mod:`ctmvs_jax.inference`, :mod:`ctmvs_jax.demo`: training, batched
-  inference / fusion / metrics, the shipped demo.
+- :mod:`ctmvs_jax.convert`: official state_dict names and layouts <-> ours.
+- :mod:`ctmvs_jax.weights`: the model's variables: init, templates, every weights file format,
+  the fit check.
+- :mod:`ctmvs_jax.predictor`: the compiled network over reference views (``Predictor``).
+- :mod:`ctmvs_jax.scene_outputs`: a scan's output folder (official layout, manifest).
+- :mod:`ctmvs_jax.evaluation`: scene -> depth maps -> fusion -> metrics.
+- :mod:`ctmvs_jax.fusion`: depth-map fusion (``normal``, ``dynamic``, ``gipuma``, one module
+  each); :mod:`ctmvs_jax.metrics`: DTU, T&T, depth errors, result tables;
+  :mod:`ctmvs_jax.ply`: the PLY reader / writer; :mod:`ctmvs_jax.atomic`: atomic writes and
+  the JSON writer.
+- :mod:`ctmvs_jax.training` (also importable as :mod:`ctmvs_jax.train`), :mod:`ctmvs_jax.demo`:
+  training, the shipped demo; :mod:`ctmvs_jax.cli`: the command lines; :mod:`ctmvs_jax.config` and
+  :mod:`ctmvs_jax.overrides`: the settings.
 """
 
 from ctmvs_jax.attention import AMT, AMTStage, EncoderLayer, LinearAttention, linear_attention

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from ctmvs_jax.geometry import resize_bilinear
-from ctmvs_jax.layers import Conv
+from ctmvs_jax.layers import Conv, torch_default_bias_init
 
 LINEAR_ATTENTION_EPS = 1e-6
 
@@ -67,11 +67,15 @@ class LinearAttention(nn.Module):
     def __call__(self, x: jax.Array, source: jax.Array) -> jax.Array:
         batch, length, _ = x.shape
         head_dim = self.embed_dim // self.num_heads
-        dense = lambda name: nn.Dense(self.embed_dim, dtype=self.dtype, name=name,
-                                      kernel_init=nn.initializers.xavier_uniform())
-        q = dense("query_projection")(x).reshape(batch, length, self.num_heads, head_dim)
-        k = dense("key_projection")(source).reshape(batch, source.shape[1], self.num_heads, head_dim)
-        v = dense("value_projection")(source).reshape(batch, source.shape[1], self.num_heads, head_dim)
+        # Official AMT._reset_parameters: xavier on the weights, torch's default on the biases.
+        def dense(name, fan_in=self.embed_dim):
+            return nn.Dense(self.embed_dim, dtype=self.dtype, name=name,
+                            kernel_init=nn.initializers.xavier_uniform(),
+                            bias_init=torch_default_bias_init(fan_in))
+
+        q = dense("query_projection", x.shape[-1])(x).reshape(batch, length, self.num_heads, head_dim)
+        k = dense("key_projection", source.shape[-1])(source).reshape(batch, source.shape[1], self.num_heads, head_dim)
+        v = dense("value_projection", source.shape[-1])(source).reshape(batch, source.shape[1], self.num_heads, head_dim)
         message = linear_attention(q, k, v).reshape(batch, length, self.embed_dim)
         return dense("out_projection")(message)
 
@@ -90,9 +94,11 @@ class EncoderLayer(nn.Module):
         x = x + LinearAttention(self.embed_dim, self.num_heads, self.dtype, name="attention")(x, source)
         x = nn.LayerNorm(self.layer_norm_eps, dtype=self.dtype, name="norm1")(x)
         xavier = nn.initializers.xavier_uniform()
-        y = nn.Dense(self.ffn_ratio * self.embed_dim, dtype=self.dtype, kernel_init=xavier,
-                     name="linear1")(x)
-        y = nn.Dense(self.embed_dim, dtype=self.dtype, kernel_init=xavier, name="linear2")(nn.relu(y))
+        hidden = self.ffn_ratio * self.embed_dim
+        y = nn.Dense(hidden, dtype=self.dtype, kernel_init=xavier,
+                     bias_init=torch_default_bias_init(x.shape[-1]), name="linear1")(x)
+        y = nn.Dense(self.embed_dim, dtype=self.dtype, kernel_init=xavier,
+                     bias_init=torch_default_bias_init(hidden), name="linear2")(nn.relu(y))
         return nn.LayerNorm(self.layer_norm_eps, dtype=self.dtype, name="norm2")(x + y)
 
 
@@ -106,12 +112,13 @@ class PatchEmbed(nn.Module):
     patch_size: int
     layer_norm_eps: float = 1e-5
     dtype: Any = jnp.float32
+    ops: Any = None  # op forms of the convolutions (ctmvs_jax.op_forms); None: "auto"
 
     @nn.compact
     def __call__(self, features: jax.Array):
         p = self.patch_size
         x = Conv(self.embed_dim, (p, p), strides=p, padding=((0, 0), (0, 0)), dtype=self.dtype,
-                 kernel_init=nn.initializers.xavier_uniform(), name="proj")(features)
+                 kernel_init=nn.initializers.xavier_uniform(), ops=self.ops, name="proj")(features)
         views, height, width, _ = x.shape
         x = x + sine_position_encoding(self.embed_dim, height, width).astype(x.dtype)
         tokens = x.reshape(views, height * width, self.embed_dim)
@@ -134,12 +141,13 @@ class AMTStage(nn.Module):
     ffn_ratio: int = 2
     layer_norm_eps: float = 1e-5
     dtype: Any = jnp.float32
+    ops: Any = None  # op forms of the convolutions (ctmvs_jax.op_forms); None: "auto"
 
     @nn.compact
     def __call__(self, features: jax.Array) -> jax.Array:
         batch, views = features.shape[:2]
         tokens, (height, width) = PatchEmbed(self.embed_dim, self.patch_size, self.layer_norm_eps,
-                                             self.dtype, name="PatchEmbed")(
+                                             self.dtype, self.ops, name="PatchEmbed")(
             features.reshape(batch * views, *features.shape[2:]))
         tokens = tokens.reshape(batch, views, height * width, self.embed_dim)
         layers = [EncoderLayer(self.embed_dim, self.num_heads, self.ffn_ratio, self.layer_norm_eps,
@@ -178,6 +186,7 @@ class AMT(nn.Module):
     ffn_ratio: int = 2
     layer_norm_eps: float = 1e-5
     dtype: Any = jnp.float32
+    ops: Any = None  # op forms of the convolutions (ctmvs_jax.op_forms); None: "auto"
 
     @nn.compact
     def __call__(self, stage_features: Sequence[jax.Array]) -> list[jax.Array]:
@@ -185,7 +194,7 @@ class AMT(nn.Module):
         for stage, features in enumerate(stage_features):
             amt_out = AMTStage(self.layer_kinds[stage], self.embed_dim, self.num_heads,
                                self.patch_sizes[stage], self.ffn_ratio, self.layer_norm_eps,
-                               self.dtype, name=f"AMT{stage + 1}")(features)
+                               self.dtype, self.ops, name=f"AMT{stage + 1}")(features)
             if stage == 0:
                 if amt_out.shape[-1] != features.shape[-1]:
                     raise ValueError(
@@ -195,12 +204,13 @@ class AMT(nn.Module):
                 outputs.append(amt_out)
                 continue
             batch, views, height, width, channels = features.shape
-            xavier = nn.initializers.xavier_uniform()
-            reduced = Conv(channels, (1, 1), use_bias=False, dtype=self.dtype, kernel_init=xavier,
+            # dim_reduction_* / smooth_* sit outside the official AMT module, so they keep
+            # torch's default init (Conv's default), not AMT._reset_parameters' xavier.
+            reduced = Conv(channels, (1, 1), use_bias=False, dtype=self.dtype, ops=self.ops,
                            name=f"dim_reduction_{stage}")(amt_out.reshape(batch * views, *amt_out.shape[2:]))
             upsampled = resize_bilinear(reduced, height, width, spatial_axes=(1, 2))
             merged = upsampled + features.reshape(batch * views, height, width, channels)
-            smoothed = Conv(channels, (3, 3), use_bias=False, dtype=self.dtype, kernel_init=xavier,
+            smoothed = Conv(channels, (3, 3), use_bias=False, dtype=self.dtype, ops=self.ops,
                             name=f"smooth_{stage}")(merged)
             outputs.append(smoothed.reshape(batch, views, height, width, channels))
         return outputs

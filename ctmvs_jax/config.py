@@ -1,19 +1,33 @@
-"""Typed configuration: the model, the data and the training recipe, with named presets.
+"""The one typed config tree: model, data, optimiser, loss, training loop, fusion and evaluation
+settings, and the named presets.
 
 Every number the network needs comes from :class:`CTMVSNetConfig`; the defaults are the official
-CT-MVSNet values (``../shared/REFERENCE.md``). Presets (:func:`get_preset`) bundle model, data and
-training settings for ``dtu``, ``blendedmvs``, ``tnt`` and ``synthetic``; command-line flags
-override single fields (:func:`apply_overrides`).
+CT-MVSNet values (``../shared/REFERENCE.md``). :class:`Config` holds one section per idea:
+``model`` (:class:`CTMVSNetConfig`), ``data`` (:class:`DataConfig`), ``optim``
+(:class:`OptimConfig`), ``loss`` (:class:`LossConfig`), ``train`` (:class:`TrainConfig`, the
+loop), ``fusion`` (:class:`FusionConfig`) and ``eval`` (:class:`EvalConfig`). ``optim`` and
+``loss`` are all that shape the compiled train step besides ``model``. Each section
+checks its values when built (:class:`ConfigError`, one line naming ``section.field``).
+
+Presets live here and only here: :func:`get_preset` (``dtu``, ``blendedmvs``, ``tnt``,
+``synthetic``) and :func:`fusion_preset` (the official fusion thresholds per method and data
+set). Command-line overrides ``section.field=value``, typed from these annotations, are
+:mod:`ctmvs_jax.overrides`. Configs stored before ``optim`` / ``loss`` had their own sections
+(``train.lr`` ...) are read through :func:`upgrade_config_dict`.
 """
 
 from __future__ import annotations
 
-import ast
 import dataclasses
+import math
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, Mapping
+
+from ctmvs_jax.op_forms import resolve_ops
 
 AttentionKind = Literal["self", "cross"]
+# Parts that CTMVSNetConfig.keep_float32 can keep in float32 under a lower-precision dtype.
+FLOAT32_PARTS = ("features", "amt", "cost_volume", "regularizer", "prob_logits")
 
 
 @dataclass(frozen=True)
@@ -44,6 +58,16 @@ class CTMVSNetConfig:
       remat_view_costs: recompute each source view's warped features and weighted squared
         difference in the backward pass, so training memory does not grow with the number of
         views (the fold's carry is the only per-stage volume kept).
+      ops: implementation per op family (:mod:`ctmvs_jax.op_forms`): "auto" (CPU-tuned forms on
+        the CPU backend, plain XLA ops elsewhere), "cpu_tuned" or "xla", optionally with
+        per-family overrides, e.g. "xla,dcn=cpu_tuned" (families: conv3d, kernel_grad, schedule,
+        transpose, dcn). Same values and gradients either way, up to summation order.
+      keep_float32: parts of the network computed in float32 when ``dtype`` is lower precision
+        (any of ``FLOAT32_PARTS``: "features", "amt", "cost_volume", "regularizer",
+        "prob_logits"; the softmax and the geometry are always float32). Default none: with the
+        shipped weights (N=3 128x160) keeping the logits, the cost volume or the whole U-Net in
+        float32 left 11-13 % of final depths > 4 intervals off, as all-bfloat16 (11.5 %);
+        measure with ``benchmarks/bench_precision.py``.
       (The remat options change memory and time of training only; values and gradients are the
       same, and inference ignores them.)
     """
@@ -68,6 +92,8 @@ class CTMVSNetConfig:
     remat_cost_regularizer: bool = False
     remat_feature_heads: bool = True
     remat_view_costs: bool = True
+    ops: str = "auto"
+    keep_float32: tuple[str, ...] = ()
 
     def __post_init__(self):
         n = len(self.ndepths)
@@ -79,10 +105,10 @@ class CTMVSNetConfig:
                     f"CTMVSNetConfig.{name}: expected {n} entries (one per stage), got "
                     f"{getattr(self, name)!r}")
         for stage, depth in enumerate(self.ndepths):
-            if depth % 8:
+            if depth < 8 or depth % 8:
                 raise ValueError(
                     f"CTMVSNetConfig.ndepths[{stage}]={depth}: the 3D U-Net halves the depth axis "
-                    f"three times, so every stage needs a multiple of 8 hypotheses")
+                    f"three times, so every stage needs a positive multiple of 8 hypotheses")
         for stage, layers in enumerate(self.amt_layers):
             if not layers or layers[0] != "self" or any(k not in ("self", "cross") for k in layers):
                 raise ValueError(
@@ -95,6 +121,11 @@ class CTMVSNetConfig:
                 f"attention_heads={self.attention_heads}")
         if self.dtype not in ("float32", "bfloat16", "float16"):
             raise ValueError(f"CTMVSNetConfig.dtype: expected float32/bfloat16/float16, got {self.dtype!r}")
+        resolve_ops(self.ops, backend="cpu")  # validates the spec (raises naming the field)
+        unknown = set(self.keep_float32) - set(FLOAT32_PARTS)
+        if unknown:
+            raise ValueError(f"CTMVSNetConfig.keep_float32: unknown parts {sorted(unknown)}; "
+                             f"expected a subset of {FLOAT32_PARTS}")
 
     @property
     def feature_channels(self) -> tuple[int, int, int]:
@@ -107,23 +138,48 @@ class CTMVSNetConfig:
         return len(self.ndepths)
 
 
+class ConfigError(ValueError):
+    """A config value outside its valid range; the message names ``section.field`` and the
+    expectation on one line."""
+
+
+def _require(ok: bool, where: str, value: Any, expected: str) -> None:
+    if not ok:
+        raise ConfigError(f"{where}={value!r}: expected {expected}")
+
+
+#: ``DataConfig.dataset`` values (the loaders of :func:`ctmvs_jax.data.build_dataset`).
+DATASETS = ("dtu", "dtu_eval", "blendedmvs", "tnt", "general", "synthetic")
+
+
 @dataclass(frozen=True)
 class DataConfig:
     """Where the data is and how samples are formed.
 
     Attributes:
-      dataset: one of "dtu", "dtu_eval", "blendedmvs", "tnt", "general".
+      dataset: the loader: "dtu", "dtu_eval", "blendedmvs", "tnt", "general" or "synthetic"
+        (fresh rendered scenes, :class:`ctmvs_jax.data.stream.SyntheticStream`; no root needed).
       root: data set root folder.
-      train_list / val_list / test_list: scan or scene list files (None = the packaged lists).
-      num_views: views per sample (reference + sources).
+      train_list: training scan list file (None = the packaged list).
+      val_list: validation scan list file (None = the packaged list).
+      test_list: evaluation scan list file (None = the packaged list).
+      num_views: views per sample (reference + sources), at least 2.
       num_depth: depth planes of the full range (``depth_values`` length).
-      interval_scale: multiplies the cam.txt depth interval.
-      height / width: training crop size (multiples of 32).
-      max_h / max_w: evaluation resize bound (sides made multiples of 32).
-      light_idx: DTU evaluation lighting (-1 = all 7 for training, 3 = the test default).
+      interval_scale: multiplies the cam.txt depth interval (positive).
+      height: training crop height (a multiple of 32).
+      width: training crop width (a multiple of 32).
+      max_h: evaluation resize bound, height (sides made multiples of 32).
+      max_w: evaluation resize bound, width.
+      light_idx: DTU evaluation lighting (-1 = all 7, 3 = the test default).
       train_light_idx: lighting conditions of the DTU training loader: -1 = all 7 (official),
         k = only condition k.
-      tnt_split: "intermediate" or "advanced"; tnt_cams: "cams" or "cams_1".
+      tnt_split: Tanks and Temples split, "intermediate" or "advanced".
+      tnt_cams: Tanks and Temples camera folder, "cams" or "cams_1".
+      num_workers: loader threads.
+      prefetch: batches loaded ahead.
+      stream_length: samples per epoch of the on-the-fly synthetic data (``dataset="synthetic"``,
+        a fresh scene per sample).
+      stream_val_length: samples of the synthetic data's held-out validation split.
     """
 
     dataset: str = "dtu"
@@ -144,40 +200,50 @@ class DataConfig:
     tnt_cams: str = "cams"
     num_workers: int = 4
     prefetch: int = 4
+    stream_length: int = 100_000
+    stream_val_length: int = 48
+
+    def __post_init__(self):
+        _require(self.dataset in DATASETS, "data.dataset", self.dataset, f"one of {DATASETS}")
+        _require(self.num_views >= 2, "data.num_views", self.num_views,
+                 "at least 2 (a reference and a source view)")
+        _require(self.num_depth >= 2, "data.num_depth", self.num_depth, "at least 2 depth planes")
+        _require(math.isfinite(self.interval_scale) and self.interval_scale > 0,
+                 "data.interval_scale", self.interval_scale, "a positive number")
+        for name in ("height", "width"):
+            value = getattr(self, name)
+            _require(value >= 32 and value % 32 == 0, f"data.{name}", value,
+                     "a positive multiple of 32 (the 3D U-Net halves the image three times at "
+                     "the coarsest stage)")
+        for name in ("max_h", "max_w"):
+            _require(getattr(self, name) >= 32, f"data.{name}", getattr(self, name), ">= 32")
+        _require(self.tnt_split in ("intermediate", "advanced"), "data.tnt_split", self.tnt_split,
+                 "'intermediate' or 'advanced'")
+        _require(self.tnt_cams in ("cams", "cams_1"), "data.tnt_cams", self.tnt_cams,
+                 "'cams' or 'cams_1'")
+        _require(self.num_workers >= 0, "data.num_workers", self.num_workers, ">= 0")
+        _require(self.prefetch >= 1, "data.prefetch", self.prefetch, ">= 1")
+        for name in ("stream_length", "stream_val_length"):
+            _require(getattr(self, name) >= 1, f"data.{name}", getattr(self, name), ">= 1")
 
 
 @dataclass(frozen=True)
-class TrainConfig:
-    """The optimisation recipe (the paper's / official train.sh values) and the loop's settings.
+class OptimConfig:
+    """The optimiser and its schedule (the paper's / official ``train.sh`` values). With
+    :class:`LossConfig` it is all that shapes the compiled train step besides the model.
 
     Attributes:
-      epochs: training epochs; lr: base learning rate.
-      lr_milestones / lr_gamma: multiply the rate by ``lr_gamma`` from the first iteration of each
-        milestone epoch (official ``--lrepochs 6,8,12:2``).
-      warmup_iters / warmup_factor: linear warm-up from ``lr * warmup_factor`` over that many
-        iterations (official ``WarmupMultiStepLR``).
+      lr: base learning rate (positive).
+      lr_milestones: epochs from whose first iteration the rate is multiplied by ``lr_gamma``
+        (official ``--lrepochs 6,8,12:2``).
+      lr_gamma: the factor at each milestone.
+      warmup_iters: iterations of linear warm-up (official ``WarmupMultiStepLR``; 0 = none).
+      warmup_factor: the warm-up starts at ``lr * warmup_factor``.
       weight_decay: coupled L2 decay (``torch.optim.Adam(weight_decay=...)``, not AdamW).
-      adam_b1 / adam_b2: Adam betas.
-      batch_size: samples per device; global_batch_size: if set, the samples per step over all
-        devices (must divide over them) instead.
-      seed: initialisation, shuffling and RNG seed.
-      ce_weight / fm_weight: the paper's lambda_1 = 2 and lambda_2 = 1.2 (0 disables FM).
-      fm_clamp: ``(upsilon_1, upsilon_2)``: the paper's (0.6, 1.7); the official code uses
-        (1.2, 3.5). fm_eps: the ratio's epsilon.
-      stage_weights: per-stage weights of the loss (official ``dlossw`` 1, 1, 1).
-      log_every / image_every: TensorBoard scalars / images every that many iterations.
-      checkpoint_every: also checkpoint every that many iterations (0: only at epoch ends).
-      keep_checkpoints: how many of the latest checkpoints to keep (plus the best by validation).
-      validate_every: validate every that many epochs (and after the last).
-      validate_at_start: also validate the initial weights (iteration 0).
-      max_val_batches: validate on at most that many batches (None: the whole split).
-      max_steps: stop after that many iterations (None: ``epochs`` epochs).
-      init_from: start from these weights (our checkpoint folder, an official ``.ckpt`` or a
-        state_dict ``.npz``) with a fresh optimiser, e.g. BlendedMVS fine-tuning from DTU.
-      output_dir: default run folder.
+      adam_b1: Adam's first-moment decay.
+      adam_b2: Adam's second-moment decay.
     """
 
-    epochs: int = 16
     lr: float = 1e-3
     lr_milestones: tuple[int, ...] = (6, 8, 12)
     lr_gamma: float = 0.5
@@ -186,14 +252,87 @@ class TrainConfig:
     weight_decay: float = 1e-4
     adam_b1: float = 0.9
     adam_b2: float = 0.999
-    batch_size: int = 1  # per device
-    global_batch_size: int | None = None
-    seed: int = 0
+
+    def __post_init__(self):
+        _require(math.isfinite(self.lr) and self.lr > 0, "optim.lr", self.lr, "a positive rate")
+        _require(all(m >= 0 for m in self.lr_milestones), "optim.lr_milestones",
+                 self.lr_milestones, "epochs >= 0")
+        _require(self.lr_gamma > 0, "optim.lr_gamma", self.lr_gamma, "a positive factor")
+        _require(self.warmup_iters >= 0, "optim.warmup_iters", self.warmup_iters, ">= 0")
+        _require(0 < self.warmup_factor <= 1, "optim.warmup_factor", self.warmup_factor,
+                 "a factor in (0, 1]")
+        _require(self.weight_decay >= 0, "optim.weight_decay", self.weight_decay, ">= 0")
+        for name in ("adam_b1", "adam_b2"):
+            _require(0 <= getattr(self, name) < 1, f"optim.{name}", getattr(self, name),
+                     "a decay in [0, 1)")
+
+
+#: ``LossConfig.fm_form`` values (:func:`ctmvs_jax.losses.feature_metric_loss`).
+FM_FORMS = ("paper", "official", "hybrid")
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """The training loss ``sum_s stage_weights[s] * (ce_weight * CE_s + fm_weight * FM_s)``.
+
+    Attributes:
+      ce_weight: the paper's lambda_1 = 2 (cross-entropy).
+      fm_weight: the paper's lambda_2 = 1.2 (feature-metric loss; 0 disables it).
+      fm_clamp: ``(upsilon_1, upsilon_2)``: the paper's (0.6, 1.7); the official code uses
+        (1.2, 3.5).
+      fm_eps: the FM ratio's epsilon.
+      fm_form: "paper" (``Upsilon * |D - D_gt|``, masked), "official" (``smooth_l1(Upsilon * D -
+        Upsilon * D_gt)`` over all pixels) or "hybrid" (paper weight, smooth-L1 error); see
+        :func:`ctmvs_jax.losses.feature_metric_loss`.
+      stage_weights: per-stage weights (official ``dlossw`` 1, 1, 1).
+    """
+
     ce_weight: float = 2.0
     fm_weight: float = 1.2
     fm_clamp: tuple[float, float] = (0.6, 1.7)
     fm_eps: float = 1e-8
+    fm_form: str = "paper"
     stage_weights: tuple[float, ...] = (1.0, 1.0, 1.0)
+
+    def __post_init__(self):
+        for name in ("ce_weight", "fm_weight"):
+            _require(getattr(self, name) >= 0, f"loss.{name}", getattr(self, name), ">= 0")
+        _require(self.fm_clamp[0] < self.fm_clamp[1], "loss.fm_clamp", self.fm_clamp,
+                 "(lower, upper) with lower < upper")
+        _require(self.fm_eps > 0, "loss.fm_eps", self.fm_eps, "a positive epsilon")
+        _require(self.fm_form in FM_FORMS, "loss.fm_form", self.fm_form, f"one of {FM_FORMS}")
+        _require(len(self.stage_weights) == 3 and all(w >= 0 for w in self.stage_weights),
+                 "loss.stage_weights", self.stage_weights, "3 weights >= 0 (one per stage)")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The training loop: length, batch, seeds, logging, checkpoints, validation.
+
+    Attributes:
+      epochs: training epochs.
+      batch_size: samples per device.
+      global_batch_size: if set, the samples per step over all devices (must divide over them)
+        instead of ``batch_size``.
+      seed: initialisation and shuffling seed.
+      log_every: TensorBoard scalars every that many iterations.
+      image_every: TensorBoard images every that many iterations (0 = never).
+      checkpoint_every: also checkpoint every that many iterations (0 = only at epoch ends).
+      keep_checkpoints: how many of the latest checkpoints to keep (plus the best by
+        validation), at least 1.
+      validate_every: validate every that many epochs (and after the last; 0 = only then).
+      validate_at_start: also validate the initial weights (iteration 0).
+      max_val_batches: validate on at most that many batches (None = the whole split).
+      max_steps: stop after that many iterations (None = ``epochs`` epochs).
+      init_from: start from these weights (our checkpoint folder, an official ``.ckpt`` or a
+        state_dict ``.npz``) with a fresh optimiser, e.g. BlendedMVS fine-tuning from DTU.
+      output_dir: default run folder.
+    """
+
+    epochs: int = 16
+    batch_size: int = 1
+    global_batch_size: int | None = None
+    seed: int = 0
     log_every: int = 20
     image_every: int = 200
     checkpoint_every: int = 0
@@ -205,101 +344,248 @@ class TrainConfig:
     init_from: str | None = None
     output_dir: str = "runs/ctmvsnet"
 
+    def __post_init__(self):
+        _require(self.epochs >= 1, "train.epochs", self.epochs, ">= 1")
+        _require(self.batch_size >= 1, "train.batch_size", self.batch_size,
+                 ">= 1 sample per device")
+        _require(self.global_batch_size is None or self.global_batch_size >= 1,
+                 "train.global_batch_size", self.global_batch_size, "None or >= 1")
+        for name in ("log_every", "image_every", "checkpoint_every", "validate_every"):
+            _require(getattr(self, name) >= 0, f"train.{name}", getattr(self, name), ">= 0")
+        _require(self.keep_checkpoints >= 1, "train.keep_checkpoints", self.keep_checkpoints,
+                 ">= 1 (the latest checkpoint is what --resume continues from)")
+        _require(self.max_val_batches is None or self.max_val_batches >= 1,
+                 "train.max_val_batches", self.max_val_batches, "None or >= 1")
+        _require(self.max_steps is None or self.max_steps >= 1, "train.max_steps",
+                 self.max_steps, "None or >= 1 iteration")
+
+
+#: ``FusionConfig.method`` values.
+Method = Literal["normal", "dynamic", "gipuma"]
+METHODS: tuple[str, ...] = ("normal", "dynamic", "gipuma")
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Thresholds of one fusion method (:mod:`ctmvs_jax.fusion`). The field defaults are
+    CT-MVSNet's DTU ``normal`` fusion; :func:`fusion_preset` gives every official setting.
+
+    Attributes:
+      method: "normal", "dynamic" or "gipuma".
+      conf_threshold: photometric threshold on the confidence map. normal / dynamic keep
+        ``confidence > conf_threshold`` (official ``photo_mask``); gipuma zeroes depths with
+        ``confidence < conf_threshold`` before fusing (official ``probability_filter``).
+      thres_view: normal: minimum number of consistent source views; dynamic: the same count
+        at the loosest level (the official code's leaked loop mask, see
+        :func:`ctmvs_jax.fusion.dynamic.dynamic_view`).
+      max_src_views: sources per reference taken from the front of each ``pairs`` entry.
+      pix_threshold: normal: reprojection error bound in pixels (``dist < 1``).
+      rel_depth_threshold: normal: relative depth difference bound (``< 0.01``).
+      dynamic_levels: dynamic: the levels ``i``; level ``i`` uses ``i * dynamic_pix_step`` px
+        and ``i * dynamic_rel_step`` relative depth and needs ``i`` consistent sources.
+      dynamic_pix_step: dynamic: pixels per level (1/4 officially).
+      dynamic_rel_step: dynamic: relative depth per level (1/1300 officially).
+      disp_threshold: gipuma: bound on the disparity difference in pixels.
+      num_consistent: gipuma: minimum number of consistent views.
+      gipuma_all_views: gipuma: test against every other view of the scene (fusibile without
+        view selection, as the official scripts run it); False uses the ``pairs`` sources.
+      gipuma_subpixel: gipuma: lift a consistent view's point at the exact projected
+        coordinates. False (default) is fusibile: the point is lifted from the *truncated*
+        pixel ``(int)u, (int)v`` with the depth interpolated at ``(u, v)``, which biases the
+        averaged points by up to a pixel footprint (small at DTU's 0.2-0.5 mm per pixel).
+    """
+
+    method: str = "normal"
+    conf_threshold: float = 0.03
+    thres_view: int = 5
+    max_src_views: int = 10
+    pix_threshold: float = 1.0
+    rel_depth_threshold: float = 0.01
+    dynamic_levels: tuple[int, ...] = tuple(range(2, 11))
+    dynamic_pix_step: float = 1.0 / 4.0
+    dynamic_rel_step: float = 1.0 / 1300.0
+    disp_threshold: float = 0.25
+    num_consistent: int = 3
+    gipuma_all_views: bool = True
+    gipuma_subpixel: bool = False
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ConfigError(f"fusion.method={self.method!r}: expected one of {METHODS}")
+        if self.max_src_views < 1:
+            raise ConfigError(f"fusion.max_src_views={self.max_src_views}: expected >= 1")
+        if self.method == "dynamic" and not self.dynamic_levels:
+            raise ConfigError("fusion.dynamic_levels=(): expected at least one level")
+        if any(int(i) < 1 for i in self.dynamic_levels):
+            raise ConfigError(f"fusion.dynamic_levels={self.dynamic_levels}: expected positive "
+                              f"levels")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation settings of ``eval.py`` (:func:`ctmvs_jax.evaluation.run_evaluation`) beyond
+    the data and fusion sections.
+
+    Attributes:
+      batch_per_device: reference views per device in one forward.
+      previews: write PNG previews of depth and confidence.
+      stage_previews: also preview the three stage confidences.
+      tnt_tau: Tanks and Temples F-score threshold (None = no F-score; needs
+        ``{scene}/{scene}.ply``).
+      random_seed: seed of the random weights used when no checkpoint is given.
+    """
+
+    batch_per_device: int = 1
+    previews: bool = True
+    stage_previews: bool = False
+    tnt_tau: float | None = None
+    random_seed: int = 0
+
+    def __post_init__(self):
+        _require(self.batch_per_device >= 1, "eval.batch_per_device", self.batch_per_device, ">= 1")
+        _require(self.tnt_tau is None or self.tnt_tau > 0, "eval.tnt_tau", self.tnt_tau,
+                 "None or a positive distance")
+
 
 @dataclass(frozen=True)
 class Config:
-    """Everything a run needs: model, data, training."""
+    """Everything a run needs: the model, the data, the optimiser, the loss, the training loop,
+    fusion and evaluation. Presets: :func:`get_preset`; overrides ``section.field=value``:
+    :func:`ctmvs_jax.overrides.apply_overrides`."""
 
     name: str = "dtu"
     model: CTMVSNetConfig = field(default_factory=CTMVSNetConfig)
     data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+#: The sections of :class:`Config` (its dataclass fields other than ``name``).
+SECTIONS: dict[str, type] = {"model": CTMVSNetConfig, "data": DataConfig, "optim": OptimConfig,
+                             "loss": LossConfig, "train": TrainConfig, "fusion": FusionConfig,
+                             "eval": EvalConfig}
+
+#: Before the optimiser and the loss had their own sections their fields were ``train.*``:
+#: ``{old train field: new section}`` (overrides and stored run configs are mapped through it).
+MOVED_TRAIN_FIELDS: dict[str, str] = {
+    **{f.name: "optim" for f in dataclasses.fields(OptimConfig)},
+    **{f.name: "loss" for f in dataclasses.fields(LossConfig)},
+}
+
+
+def upgrade_config_dict(stored: Mapping[str, Any]) -> dict[str, Any]:
+    """A stored ``dataclasses.asdict(Config)`` (e.g. a checkpoint's ``meta["config"]``) in the
+    current layout: ``train.lr`` etc. of configs written before the optimiser / loss sections
+    moved to ``optim.*`` / ``loss.*``. Unknown keys are kept (the caller decides)."""
+    out = {key: dict(value) if isinstance(value, Mapping) else value
+           for key, value in stored.items()}
+    train = out.get("train", {})
+    for name, section in MOVED_TRAIN_FIELDS.items():
+        if isinstance(train, dict) and name in train:
+            out.setdefault(section, {}).setdefault(name, train.pop(name))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Presets: the one place that names settings
+# ----------------------------------------------------------------------------------------------
+
+#: Presets of :func:`get_preset`; ``train.py`` trains the first three, ``eval.py`` evaluates
+#: :data:`EVAL_PRESETS`.
+PRESETS = ("dtu", "blendedmvs", "synthetic", "tnt")
+TRAIN_PRESETS = ("dtu", "blendedmvs", "synthetic")
+EVAL_PRESETS = ("dtu", "tnt", "synthetic")
+
+
+def fusion_preset(method: str = "normal", dataset: str = "dtu") -> FusionConfig:
+    """CT-MVSNet's official thresholds of fusion ``method`` for a data set (``"tnt"`` or any
+    other: DTU's). Sources:
+
+    - normal, DTU: ``conf_threshold=0.03``, ``thres_view=5`` are the ``--conf`` /
+      ``--thres_view`` defaults of CT-MVSNet ``test.py`` (TransMVSNet's are 0.3 / 5); 1 px and
+      0.01 are hard-coded in ``check_geometric_consistency``; all sources of ``pair.txt`` are
+      used (the ``src_views[:num_view]`` cut is commented out there), i.e. the 10 DTU sources.
+    - dynamic, T&T: ``--photo_threshold=0.18 --thres_view=5`` from CT-MVSNet
+      ``scripts/test_tnt.sh``; levels ``range(2, 11)``, ``i/4`` px, ``i/1300`` from
+      ``dynamic_fusion.py``. Its DTU branch hard-codes a photo threshold of 0.3 and uses the
+      argparse default ``thres_view=3``.
+    - gipuma, DTU: ``--prob_threshold 0.01 --disp_threshold 0.25 --num_consistent 3`` are the
+      CT-MVSNet ``test.py`` defaults used by ``scripts/test_dtu.sh`` (TransMVSNet: 0.05 / 0.25 /
+      5); ``normal_thresh=360`` degrees (never rejects; the normals fed to fusibile are fake
+      constants anyway) and all views of the scene (fusibile's default) from ``gipuma.py``.
+    - normal / gipuma have no official T&T setting and use DTU's.
+    """
+    if method == "dynamic" and dataset == "tnt":
+        return FusionConfig(method="dynamic", conf_threshold=0.18, thres_view=5)
+    if method == "normal":
+        return FusionConfig(method="normal", conf_threshold=0.03, thres_view=5)
+    if method == "dynamic":
+        return FusionConfig(method="dynamic", conf_threshold=0.3, thres_view=3)
+    if method == "gipuma":
+        return FusionConfig(method="gipuma", conf_threshold=0.01, disp_threshold=0.25,
+                            num_consistent=3)
+    raise ConfigError(f"fusion.method={method!r}: expected one of {METHODS}")
+
+
+def default_fusion(method: str) -> FusionConfig:
+    """Each method's usual setting: DTU's for normal / gipuma, T&T's for dynamic (its use)."""
+    return fusion_preset(method, "tnt" if method == "dynamic" else "dtu")
 
 
 def get_preset(name: str) -> Config:
-    """Named presets carrying the paper's values.
+    """Named presets carrying the paper's values; the fusion method per preset is the official
+    scripts' choice (``test_dtu.sh``: gipuma; ``test_tnt.sh``: ``dynamic_fusion.py``;
+    ``test.py``'s own ``--filter_method`` default, normal, elsewhere).
 
-    - ``dtu``: train N=5 at 512x640, 192 planes, interval x1.06; eval N=5 at most 864x1152.
+    - ``dtu``: train N=5 at 512x640, 192 planes, interval x1.06; eval N=5 at most 864x1152,
+      gipuma fusion.
     - ``blendedmvs``: fine-tune N=4 at 576x768, lr 2e-4, x0.5 after epochs 6, 10, 14.
-    - ``tnt``: N=10, interval x1.0, full resolution (long side 1920).
-    - ``synthetic``: a CPU-sized setting for the generated scenes of :mod:`ctmvs_jax.data.synthetic`
-      (N=3 at 128x160, 192 planes; a few hundred iterations).
+    - ``tnt``: N=10, interval x1.0, full resolution (long side 1920), dynamic fusion.
+    - ``synthetic``: a CPU-sized recipe on fresh rendered scenes (:mod:`ctmvs_jax.data.stream`),
+      normal fusion.
     """
     model = CTMVSNetConfig()
     if name == "dtu":
-        return Config(name, model, DataConfig(), TrainConfig())
+        return Config(name, model, DataConfig(), fusion=fusion_preset("gipuma", "dtu"))
     if name == "blendedmvs":
         return Config(
             name, model,
             DataConfig(dataset="blendedmvs", num_views=4, height=576, width=768, interval_scale=1.0),
-            TrainConfig(lr=2e-4, lr_milestones=(6, 10, 14)))
+            OptimConfig(lr=2e-4, lr_milestones=(6, 10, 14)), fusion=fusion_preset("normal"))
     if name == "tnt":
         return Config(
             name, model,
-            DataConfig(dataset="tnt", num_views=10, interval_scale=1.0, max_h=1088, max_w=1920,
-                       light_idx=-1),
-            TrainConfig())
+            # As the official tnt_eval.py: cams_1 (hard-coded there) and each scene at its own
+            # size floored to 32: 1920x1080 -> 1920x1056, the 2048x1080 scenes (Lighthouse,
+            # M60, Panther) -> 2048x1056, hence the 1088x2048 bound.
+            DataConfig(dataset="tnt", num_views=10, interval_scale=1.0, max_h=1088, max_w=2048,
+                       light_idx=-1, tnt_cams="cams_1"),
+            fusion=fusion_preset("dynamic", "tnt"))
     if name == "synthetic":
+        # A CPU-sized recipe on fresh rendered scenes (ctmvs_jax.data.stream): N=3 at 64x96
+        # (the network is fully convolutional; the stream's focal lengths give the pixel scale
+        # of 128x160 to 320x400 images), 250 samples per epoch (new seeds every epoch),
+        # validation on 32 held-out scenes every epoch.
         return Config(
             name, model,
-            DataConfig(dataset="dtu", num_views=3, height=128, width=160, max_h=128, max_w=160,
-                       num_workers=2, prefetch=2),
-            # ~340 iterations on `train.py --generate-synthetic` data (2 training scans x 8 views x
-            # 7 lights = 112 samples per epoch), validated on 20 samples of the third scan.
-            TrainConfig(epochs=3, warmup_iters=50, lr_milestones=(2,), log_every=10,
-                        image_every=50, checkpoint_every=100, validate_at_start=True,
-                        max_val_batches=20, output_dir="runs/synthetic"))
-    raise ValueError(f"unknown preset {name!r}: expected one of dtu, blendedmvs, tnt, synthetic")
+            DataConfig(dataset="synthetic", num_views=3, height=64, width=96, max_h=128,
+                       max_w=160, num_workers=2, prefetch=4, stream_length=250,
+                       stream_val_length=32),
+            OptimConfig(warmup_iters=200, lr_milestones=(24, 32)),
+            LossConfig(fm_weight=0.0),
+            TrainConfig(epochs=40, log_every=25, image_every=250, checkpoint_every=250,
+                        validate_at_start=True, output_dir="runs/synthetic"),
+            fusion=fusion_preset("normal"))
+    raise ConfigError(f"unknown preset {name!r}: expected one of {', '.join(PRESETS)}")
 
 
-def parse_value(text: str, current: Any, where: str) -> Any:
-    if isinstance(current, bool):
-        if text.lower() in ("1", "true", "yes", "on"):
-            return True
-        if text.lower() in ("0", "false", "no", "off"):
-            return False
-        raise ValueError(f"{where}: expected a boolean, got {text!r}")
-    if isinstance(current, str) or current is None:
-        if current is None and text.lower() == "none":
-            return None
-        try:
-            value = ast.literal_eval(text)
-            if current is None:
-                return value
-        except (ValueError, SyntaxError):
-            pass
-        return text
-    try:
-        value = ast.literal_eval(text)
-    except (ValueError, SyntaxError) as err:
-        raise ValueError(f"{where}: cannot parse {text!r} as {type(current).__name__}") from err
-    if isinstance(current, tuple):
-        value = tuple(value) if isinstance(value, (list, tuple)) else (value,)
-        return tuple(tuple(v) if isinstance(v, list) else v for v in value)
-    if isinstance(current, float) and isinstance(value, int):
-        value = float(value)
-    if not isinstance(value, type(current)):
-        raise ValueError(f"{where}: expected {type(current).__name__}, got {text!r}")
-    return value
-
-
-def apply_overrides(config: Config, overrides: list[str]) -> Config:
-    """Apply ``section.field=value`` overrides, e.g. ``model.ndepths=(32,16,8)``, ``train.lr=5e-4``."""
-    for item in overrides:
-        if "=" not in item:
-            raise ValueError(f"override {item!r}: expected section.field=value")
-        key, text = item.split("=", 1)
-        parts = key.strip().split(".")
-        if len(parts) != 2 or parts[0] not in ("model", "data", "train"):
-            raise ValueError(f"override {item!r}: expected model.<field>, data.<field> or train.<field>")
-        section_name, field_name = parts
-        section = getattr(config, section_name)
-        names = {f.name for f in dataclasses.fields(section)}
-        if field_name not in names:
-            raise ValueError(
-                f"override {item!r}: {type(section).__name__} has no field {field_name!r} "
-                f"(fields: {', '.join(sorted(names))})")
-        value = parse_value(text.strip(), getattr(section, field_name), f"override {key}")
-        config = dataclasses.replace(
-            config, **{section_name: dataclasses.replace(section, **{field_name: value})})
-    return config
+def evaluation_config(config: Config) -> Config:
+    """``config`` as evaluation reads it: the on-the-fly ``synthetic`` data set has no test split;
+    its scenes on disk (``eval.py --demo``, ``train.py --generate-synthetic``) are written in the
+    DTU-eval layout, so evaluation reads them as ``dtu``. Other configs are returned as they are."""
+    if config.data.dataset != "synthetic":
+        return config
+    return dataclasses.replace(config, data=dataclasses.replace(config.data, dataset="dtu"))

@@ -1,4 +1,5 @@
-"""Weights in and out: the official PyTorch ``state_dict`` <-> Flax variables.
+"""The official PyTorch ``state_dict`` <-> Flax variables: names and layouts only (no files,
+no checks; reading, writing and the fit check live in :mod:`ctmvs_jax.weights`).
 
 Names map one to one: an official key such as ``feature.out1.1.conv_offset_mask.weight`` is the
 Flax path ``params/feature/out1_1/conv_offset_mask/kernel``. Indices of ``nn.Sequential`` /
@@ -10,18 +11,23 @@ kernels transposed from PyTorch's channels-first layouts to Flax's channels-last
   (no flip: :func:`ctmvs_jax.layers.conv_transpose_subpixel` uses the taps directly);
 - Linear ``[out, in]`` -> ``[in, out]``.
 
-``num_batches_tracked`` buffers are ignored on the way in and not produced on the way out (the
-official code loads the result with ``strict=False``, or strict apart from those keys).
+The official -> Flax direction is found from a template of the model's variables
+(:func:`official_name_map`), so a key the model does not have is reported, never guessed.
+``num_batches_tracked`` buffers (and the recomputed sine tables of old checkpoints) are ignored on
+the way in and not produced on the way out (the official code loads the result strict apart from
+those keys).
 """
 
 from __future__ import annotations
 
 import re
-from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple
 
 import numpy as np
-from flax.traverse_util import flatten_dict, unflatten_dict
+from flax.traverse_util import flatten_dict
+
+__all__ = ["flax_path_to_official", "official_name_map", "MappedStateDict", "map_state_dict",
+           "flax_to_torch"]
 
 # Containers whose numeric children are indices (official name -> flax name joins with "_").
 _INDEXED_CONTAINERS = {
@@ -34,23 +40,6 @@ _TRANSPOSED_CONV_MODULES = {"upsample1", "upsample2", "conv7", "conv9", "conv11"
 _IGNORED_SUFFIXES = ("num_batches_tracked",)
 # Non-persistent buffers that old checkpoints may carry (the sine tables are recomputed).
 _IGNORED_KEYS = re.compile(r"^AMT\.AMT\d+\.(PatchEmbed\.pos|pos_encoding)\.pe$")
-
-
-class ConversionError(ValueError):
-    """Unknown, missing or mis-shaped keys between a state_dict and the Flax variables."""
-
-
-def _official_modules_to_flax(parts: list[str]) -> tuple[str, ...]:
-    top = parts[0]
-    containers = _INDEXED_CONTAINERS.get(top, set())
-    out: list[str] = []
-    for part in parts:
-        scope = _INDEXED_CONTAINERS[None] if len(out) == 1 else containers
-        if part.isdigit() and out and out[-1] in scope:
-            out[-1] = f"{out[-1]}_{part}"
-        else:
-            out.append(part)
-    return tuple(out)
 
 
 def _flax_modules_to_official(parts: tuple[str, ...]) -> list[str]:
@@ -117,47 +106,45 @@ def official_name_map(variables: Mapping[str, Any]) -> dict[str, tuple[str, ...]
     return {flax_path_to_official(path): path for path in flat}
 
 
-def torch_to_flax(state_dict: Mapping[str, Any], variables: Mapping[str, Any]) -> dict:
-    """Convert an official ``state_dict`` onto the structure of ``variables`` (from ``model.init``).
+class MappedStateDict(NamedTuple):
+    """A state_dict on Flax names and layouts (see :func:`map_state_dict`).
+
+    Fields: ``variables`` (flat ``{flax path: float32 array}`` in Flax layout), ``official_shapes``
+    (``{flax path: the state_dict's shape}``, for messages), ``unknown`` (official keys the
+    template has no parameter for, sorted).
+    """
+
+    variables: dict[tuple[str, ...], np.ndarray]
+    official_shapes: dict[tuple[str, ...], tuple[int, ...]]
+    unknown: tuple[str, ...]
+
+
+def map_state_dict(state_dict: Mapping[str, Any], template: Mapping[str, Any]) -> MappedStateDict:
+    """Rename and transpose an official ``state_dict`` onto the Flax paths of ``template``.
 
     Args:
-      state_dict: official key -> array (numpy or torch tensors).
-      variables: a Flax variable tree whose structure and shapes the result follows.
+      state_dict: official key -> array (numpy or torch tensors), without prefixes.
+      template: a Flax variable tree (``{"params", "batch_stats"}``; arrays or
+        ``jax.ShapeDtypeStruct``) whose names define the mapping.
     Returns:
-      ``{"params": ..., "batch_stats": ...}`` as numpy float32 arrays.
-    Raises:
-      ConversionError listing every unknown, missing and mis-shaped key.
+      a :class:`MappedStateDict`. Nothing is checked here: keys of the template missing from the
+      state_dict are simply absent, and shapes are not compared
+      (:func:`ctmvs_jax.weights.check_fit` does both).
     """
-    name_map = official_name_map(variables)
-    template = flatten_dict({k: variables[k] for k in ("params", "batch_stats") if k in variables})
-    converted, unknown, shape_errors = {}, [], []
+    name_map = official_name_map(template)
+    converted, shapes, unknown = {}, {}, []
     for key, value in state_dict.items():
         if key.endswith(_IGNORED_SUFFIXES) or _IGNORED_KEYS.match(key):
             continue
-        if key not in name_map:
+        path = name_map.get(key)
+        if path is None:
             unknown.append(key)
             continue
-        path = name_map[key]
         array = np.asarray(value.detach().cpu().numpy() if hasattr(value, "detach") else value)
         kind = _leaf_kind(path[1:-1], path[-1], array.ndim)
-        array = _to_flax_array(kind, array).astype(np.float32)
-        expected = tuple(np.shape(template[path]))
-        if array.shape != expected:
-            shape_errors.append(f"{key}: state_dict {tuple(np.shape(value))} -> {array.shape}, "
-                                f"model expects {expected} (flax {'/'.join(path)})")
-            continue
-        converted[path] = array
-    missing = sorted(set(name_map) - set(state_dict))
-    if unknown or missing or shape_errors:
-        lines = []
-        if unknown:
-            lines.append(f"unknown keys ({len(unknown)}): " + ", ".join(sorted(unknown)))
-        if missing:
-            lines.append(f"missing keys ({len(missing)}): " + ", ".join(missing))
-        if shape_errors:
-            lines.append(f"mis-shaped keys ({len(shape_errors)}):\n  " + "\n  ".join(shape_errors))
-        raise ConversionError("state_dict does not fit the model:\n" + "\n".join(lines))
-    return unflatten_dict(converted)
+        converted[path] = _to_flax_array(kind, array).astype(np.float32)
+        shapes[path] = tuple(array.shape)
+    return MappedStateDict(converted, shapes, tuple(sorted(unknown)))
 
 
 def flax_to_torch(variables: Mapping[str, Any]) -> dict[str, np.ndarray]:
@@ -173,45 +160,3 @@ def flax_to_torch(variables: Mapping[str, Any]) -> dict[str, np.ndarray]:
         kind = _leaf_kind(path[1:-1], path[-1], array.ndim)
         state_dict[flax_path_to_official(path)] = np.ascontiguousarray(_to_torch_array(kind, array))
     return state_dict
-
-
-def load_torch_checkpoint(path: str | Path) -> dict[str, np.ndarray]:
-    """Read an official ``.ckpt`` (``{"model": state_dict, ...}``) into a name -> numpy dict.
-
-    Needs PyTorch (``pip install "ctmvs_jax[torch]"``). Keys prefixed ``module.`` (DataParallel /
-    DDP checkpoints) are stripped.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    try:
-        import torch
-    except ImportError as err:
-        raise ImportError(
-            f"reading the PyTorch checkpoint {path} needs torch, which is not installed: "
-            f"pip install 'ctmvs_jax[torch]' (or convert it once elsewhere with "
-            f"ctmvs_jax.convert and save the result as .npz)") from err
-    checkpoint = torch.load(str(path), map_location="cpu", weights_only=False)
-    if isinstance(checkpoint, Mapping) and "model" in checkpoint:
-        state_dict = checkpoint["model"]
-    elif isinstance(checkpoint, Mapping) and all(hasattr(v, "shape") for v in checkpoint.values()):
-        state_dict = checkpoint
-    else:
-        keys = list(checkpoint.keys()) if isinstance(checkpoint, Mapping) else type(checkpoint).__name__
-        raise ValueError(f"{path}: expected {{'model': state_dict, ...}} or a state_dict, got {keys}")
-    out = {}
-    for key, value in state_dict.items():
-        key = key[len("module."):] if key.startswith("module.") else key
-        out[key] = value.detach().cpu().numpy()
-    return out
-
-
-def save_state_dict_npz(path: str | Path, state_dict: Mapping[str, Any]) -> None:
-    """Write a state_dict as ``.npz`` (keys kept), e.g. to move weights without torch."""
-    np.savez(path, **{k: np.asarray(v) for k, v in state_dict.items()})
-
-
-def load_state_dict_npz(path: str | Path, prefix: str = "") -> dict[str, np.ndarray]:
-    """Read a state_dict from ``.npz``; keys starting with ``prefix`` are kept, prefix stripped."""
-    with np.load(path) as data:
-        return {k[len(prefix):]: data[k] for k in data.files if k.startswith(prefix)}

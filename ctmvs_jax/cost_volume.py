@@ -22,6 +22,7 @@ import jax.numpy as jnp
 
 from ctmvs_jax.geometry import warp_features
 from ctmvs_jax.layers import Conv, ConvBnReLU, DeconvBnReLU
+from ctmvs_jax.op_forms import OpForms
 
 
 class SourceViewCost(nn.Module):
@@ -40,11 +41,13 @@ class SourceViewCost(nn.Module):
     axis_name: str | None = None
     dtype: Any = jnp.float32
     remat: bool = False
+    ops: OpForms | str | None = None  # op forms (ctmvs_jax.op_forms); None: "auto"
 
     @nn.compact
     def __call__(self, accum, src_features, src_proj, ref_features, ref_proj, hypotheses):
         term = nn.remat(SourceViewCost._view_term) if self.remat else SourceViewCost._view_term
-        return accum + term(self, src_features, src_proj, ref_features, ref_proj, hypotheses), None
+        view_term = term(self, src_features, src_proj, ref_features, ref_proj, hypotheses)
+        return accum + view_term.astype(accum.dtype), None
 
     def _view_term(self, src_features, src_proj, ref_features, ref_proj, hypotheses):
         """``(w + 1) * (ref - warped)^2``, ``[B, D, H, W, C]``."""
@@ -52,14 +55,14 @@ class SourceViewCost(nn.Module):
         sq_diff = jnp.square(ref_features[:, None] - warped)
         block = lambda name: ConvBnReLU(1, 1, 1, 0, ndim=3, bn_decay=self.bn_decay,
                                         bn_eps=self.bn_eps, axis_name=self.axis_name,
-                                        dtype=self.dtype, name=name)
+                                        dtype=self.dtype, ops=self.ops, name=name)
         weight = block("w_net_1")(block("w_net_0")(sq_diff, self.train), self.train)
         return (weight + 1) * sq_diff
 
 
 def build_cost_volume(module_name: str, ref_features, src_features, ref_proj, src_proj,
                       hypotheses, *, train, initializing, bn_decay, bn_eps, axis_name, dtype,
-                      remat=False):
+                      remat=False, ops=None):
     """Fold :class:`SourceViewCost` over the source views (call inside a compact module, passing
     its ``is_initializing()``).
 
@@ -69,6 +72,7 @@ def build_cost_volume(module_name: str, ref_features, src_features, ref_proj, sr
       hypotheses: ``[B, D, H, W]``.
       remat: in training, recompute each view's term in the backward pass
         (:class:`SourceViewCost`).
+      ops: op forms of the weight nets' convolutions (:mod:`ctmvs_jax.op_forms`).
     Returns:
       ``[B, D, H, W, C]`` cost volume.
     """
@@ -77,7 +81,7 @@ def build_cost_volume(module_name: str, ref_features, src_features, ref_proj, sr
     if initializing:
         # Variables must exist before nn.scan can carry them: create them with one plain step
         # (same names and shapes; the values of an init pass do not matter).
-        step = SourceViewCost(train, bn_decay, bn_eps, axis_name, dtype, name=module_name)
+        step = SourceViewCost(train, bn_decay, bn_eps, axis_name, dtype, ops=ops, name=module_name)
         accum, _ = step(accum, src_features[:, 0], src_proj[:, 0], ref_features, ref_proj,
                         hypotheses)
         return accum
@@ -87,7 +91,8 @@ def build_cost_volume(module_name: str, ref_features, src_features, ref_proj, sr
                       variable_carry="batch_stats" if train else (),
                       split_rngs={"params": False},
                       in_axes=(0, 0, nn.broadcast, nn.broadcast, nn.broadcast))
-    step = scanned(train, bn_decay, bn_eps, axis_name, dtype, remat and train, name=module_name)
+    step = scanned(train, bn_decay, bn_eps, axis_name, dtype, remat and train, ops=ops,
+                   name=module_name)
     accum, _ = step(accum, jnp.moveaxis(src_features, 1, 0), jnp.moveaxis(src_proj, 1, 0),
                     ref_features, ref_proj, hypotheses)
     return accum / num_src
@@ -114,12 +119,13 @@ class DFGA(nn.Module):
     bn_eps: float = 1e-5
     axis_name: str | None = None
     dtype: Any = jnp.float32
+    ops: OpForms | str | None = None  # op forms (ctmvs_jax.op_forms); None: "auto"
 
     @nn.compact
     def __call__(self, coarse_cost, fine_cost, level: int, train: bool):
         batch, depth, height, width, channels = fine_cost.shape
         bn = dict(bn_decay=self.bn_decay, bn_eps=self.bn_eps, axis_name=self.axis_name,
-                  dtype=self.dtype)
+                  dtype=self.dtype, ops=self.ops)
         coarse = _volume_to_channels(coarse_cost)
         fine = _volume_to_channels(fine_cost)
         upsampled = DeconvBnReLU(channels * depth, 4, 2, 1, 0, ndim=2, name=f"upsample{level}",
@@ -133,7 +139,8 @@ class DFGA(nn.Module):
             coarse_to_fine[..., None, :], fine_to_fine[..., None, :],
             fine_cost.transpose(0, 2, 3, 4, 1)], axis=-2)  # [B, H, W, C + 2, D]
         flat = stacked.reshape(batch, height, width, (channels + 2) * depth)
-        out = Conv((channels + 2) * depth, (1, 1), dtype=self.dtype, name=f"output{level}")(flat)
+        out = Conv((channels + 2) * depth, (1, 1), dtype=self.dtype, ops=self.ops,
+                   name=f"output{level}")(flat)
         return out.reshape(batch, height, width, channels + 2, depth).transpose(0, 4, 1, 2, 3)
 
 
@@ -152,11 +159,12 @@ class DepthNet(nn.Module):
     axis_name: str | None = None
     dtype: Any = jnp.float32
     remat_view_costs: bool = False
+    ops: OpForms | str | None = None  # op forms (ctmvs_jax.op_forms); None: "auto"
 
     @nn.compact
     def __call__(self, stage: int, features, proj, hypotheses, prev_raw_cost, train: bool):
         bn = dict(bn_decay=self.bn_decay, bn_eps=self.bn_eps, axis_name=self.axis_name,
-                  dtype=self.dtype)
+                  dtype=self.dtype, ops=self.ops)
         raw_cost = build_cost_volume(f"weight_net_{stage}", features[:, 0], features[:, 1:],
                                      proj[:, 0], proj[:, 1:], hypotheses, train=train,
                                      initializing=self.is_initializing(),

@@ -24,9 +24,10 @@ How the fast version works (and why), see ``benchmarks/bench_dcn.py`` for the nu
 
 * **Project, then sample.** Bilinear sampling and the mask are linear, so
   ``sum_k m_k bilinear(x)(p_k) @ W_k == sum_k m_k bilinear(x @ W_k)(p_k)``. We first compute the
-  table ``P[pixel, k, :] = inputs[pixel] @ kernel[k]`` (one matmul, ``[B*H*W*9, C_out]``) and
-  then gather ``C_out``-wide rows instead of ``C_in``-wide ones (4x fewer bytes for the
-  32 -> 8 head) and need no matmul after the sampling.
+  table ``P[pixel, k, :] = inputs[pixel] @ kernel[k]`` (matmuls; formed one kernel row at a
+  time, ``[B*H*W*3, C_out]``, a third of the memory of all 9 taps) and then gather
+  ``C_out``-wide rows instead of ``C_in``-wide ones (4x fewer bytes for the 32 -> 8 head) and
+  need no matmul after the sampling.
 * **One fused pass per tap.** On XLA:CPU every materialised intermediate is expensive (fresh
   pages), and a gather is only fused into elementwise consumers, not into reductions or dots.
   So the forward pass is a ``lax.scan`` over the 3 kernel rows whose body adds the 12
@@ -41,6 +42,12 @@ How the fast version works (and why), see ``benchmarks/bench_dcn.py`` for the nu
   mask gradients), the other scatter-adds each corner's ``[B, H, W, C_out]`` updates into the
   table gradient in place; no large temporary is ever alive, and the two loops run
   concurrently.
+
+Building blocks (public, shared with ``benchmarks/bench_dcn.py``'s variants):
+:func:`tap_sample_coordinates` (absolute tap coordinates), :func:`tap_major` (``[B, H, W, 9]``
+-> ``[9, B, H, W]``), :func:`corner_term` (one bilinear corner of one tap as table rows and
+weights), :func:`gather_rows` / :func:`scatter_add_rows` (row gather / in-place scatter-add of a
+2-D table), :func:`dot_last_axis`.
 """
 
 from __future__ import annotations
@@ -52,7 +59,9 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from ctmvs_jax.layers import Conv, add_dependency
+from ctmvs_jax.conv_ops import add_dependency
+from ctmvs_jax.layers import Conv
+from ctmvs_jax.op_forms import CPU_TUNED, OpForms, resolve_ops
 
 KERNEL_SIZE = 3
 NUM_TAPS = KERNEL_SIZE * KERNEL_SIZE
@@ -140,7 +149,7 @@ def deform_conv2d_reference(
 # ----------------------------------------------------------------------------- fast version
 
 
-def _corner_term(sample_y, sample_x, tap, row_step, col_step, table_taps=NUM_TAPS,
+def corner_term(sample_y, sample_x, tap, row_step, col_step, table_taps=NUM_TAPS,
                  table_tap=None):
     """One bilinear corner of one tap, as rows of the projected table.
 
@@ -172,7 +181,7 @@ def _corner_term(sample_y, sample_x, tap, row_step, col_step, table_taps=NUM_TAP
     return rows, inside, weight
 
 
-def _gather_rows(table, rows):
+def gather_rows(table, rows):
     """``table[rows]`` for a 2-D table ``[R, D]`` and int32 ``rows`` ``[*S]`` -> ``[*S, D]``."""
     dims = lax.GatherDimensionNumbers(offset_dims=(rows.ndim,), collapsed_slice_dims=(0,),
                                       start_index_map=(0,))
@@ -180,7 +189,7 @@ def _gather_rows(table, rows):
                       mode=lax.GatherScatterMode.CLIP)
 
 
-def _scatter_add_rows(table, rows, updates):
+def scatter_add_rows(table, rows, updates):
     """``table.at[rows].add(updates)``; ``rows`` ``[*S]`` int32 in range, updates ``[*S, D]``."""
     dims = lax.ScatterDimensionNumbers(update_window_dims=(rows.ndim,), inserted_window_dims=(0,),
                                        scatter_dims_to_operand_dims=(0,))
@@ -188,87 +197,9 @@ def _scatter_add_rows(table, rows, updates):
                            mode=lax.GatherScatterMode.PROMISE_IN_BOUNDS)
 
 
-def _dot_last_axis(a, b):
+def dot_last_axis(a, b):
     """``sum(a * b, -1)`` written as explicit adds, so that a gather in ``a`` stays fused."""
     return sum(a[..., i] * b[..., i] for i in range(a.shape[-1]))
-
-
-@jax.custom_vjp
-def _sample_projected(table, sample_y, sample_x, mask):
-    """Masked bilinear sampling of the projected table, summed over taps.
-
-    Args:
-      table: ``[B*H*W*9, C_out]``, row ``pixel * 9 + k`` = ``inputs[pixel] @ kernel[k]``.
-      sample_y, sample_x: ``[9, B, H, W]`` float32 coordinates (tap-major).
-      mask: ``[9, B, H, W]`` float32.
-
-    Returns:
-      ``[B, H, W, C_out]`` float32: ``sum_k mask_k * bilinear(table[:, k])(sample_k)``.
-    """
-    _, batch, height, width = sample_y.shape
-
-    def add_kernel_row(out, kernel_row):
-        for kernel_col in range(KERNEL_SIZE):
-            tap = kernel_row * KERNEL_SIZE + kernel_col
-            for row_step, col_step in CORNERS:
-                rows, inside, weight = _corner_term(sample_y, sample_x, tap, row_step, col_step)
-                corner_weight = jnp.where(inside, weight * mask[tap], 0.0)
-                out = out + _gather_rows(table, rows).astype(_F32) * corner_weight[..., None]
-        return out, None
-
-    # A loop over the 3 kernel rows (12 gathers per step), not one fused 36-gather sum: the
-    # loop carry is always materialised, so XLA cannot fuse the sum into a consumer reduction
-    # (e.g. BatchNorm statistics), which would materialise every gather separately (~6x slower).
-    out = jnp.zeros((batch, height, width, table.shape[1]), _F32)
-    out, _ = lax.scan(add_kernel_row, out, jnp.arange(KERNEL_SIZE, dtype=jnp.int32))
-    return out
-
-
-def _sample_projected_fwd(table, sample_y, sample_x, mask):
-    return _sample_projected(table, sample_y, sample_x, mask), (table, sample_y, sample_x, mask)
-
-
-def _sample_projected_bwd(residuals, out_grad):
-    """Table gradient by in-place scatter-add; coordinate / mask gradients from corner dots.
-
-    With ``d_c = <table[row_c], out_grad>`` for the 4 corners (0 when outside) and the
-    fractions ``fy, fx``: ``d mask = sum_c w_c d_c``,
-    ``d y = mask * ((1 - fx)(d_10 - d_00) + fx (d_11 - d_01))`` and symmetrically for ``x``.
-    The dot products and the scatter-adds are two independent scans over the taps, so XLA runs
-    them concurrently (each is a single-threaded loop on XLA:CPU).
-    """
-    table, sample_y, sample_x, mask = residuals
-    out_grad = out_grad.astype(_F32)
-    taps = jnp.arange(NUM_TAPS, dtype=jnp.int32)
-
-    def tap_corner_dots(carry, tap):
-        dots = []
-        for row_step, col_step in CORNERS:
-            rows, inside, _ = _corner_term(sample_y, sample_x, tap, row_step, col_step)
-            corner_dot = _dot_last_axis(_gather_rows(table, rows).astype(_F32), out_grad)
-            dots.append(jnp.where(inside, corner_dot, 0.0))
-        return carry, jnp.stack(dots)
-
-    def scatter_tap(table_grad, tap):
-        for row_step, col_step in CORNERS:
-            rows, inside, weight = _corner_term(sample_y, sample_x, tap, row_step, col_step)
-            updates = jnp.where(inside, weight * mask[tap], 0.0)[..., None] * out_grad
-            table_grad = _scatter_add_rows(table_grad, rows, updates)
-        return table_grad, None
-
-    _, corner_dots = lax.scan(tap_corner_dots, (), taps)  # [9, 4, B, H, W]
-    table_grad, _ = lax.scan(scatter_tap, jnp.zeros(table.shape, _F32), taps)
-    dot_00, dot_01, dot_10, dot_11 = jnp.moveaxis(corner_dots, 1, 0)  # each [9, B, H, W]
-    frac_y = sample_y - jnp.floor(sample_y)
-    frac_x = sample_x - jnp.floor(sample_x)
-    mask_grad = ((1 - frac_y) * ((1 - frac_x) * dot_00 + frac_x * dot_01)
-                 + frac_y * ((1 - frac_x) * dot_10 + frac_x * dot_11))
-    y_grad = mask * ((1 - frac_x) * (dot_10 - dot_00) + frac_x * (dot_11 - dot_01))
-    x_grad = mask * ((1 - frac_y) * (dot_01 - dot_00) + frac_y * (dot_11 - dot_10))
-    return table_grad.astype(table.dtype), y_grad, x_grad, mask_grad
-
-
-_sample_projected.defvjp(_sample_projected_fwd, _sample_projected_bwd)
 
 
 def _row_table(inputs_flat, kernel_rows, kernel_row):
@@ -281,7 +212,7 @@ def _row_corners(sample_y, sample_x, kernel_row):
     for kernel_col in range(KERNEL_SIZE):
         tap = kernel_row * KERNEL_SIZE + kernel_col
         for corner, (row_step, col_step) in enumerate(CORNERS):
-            rows, inside, weight = _corner_term(sample_y, sample_x, tap, row_step, col_step,
+            rows, inside, weight = corner_term(sample_y, sample_x, tap, row_step, col_step,
                                                 table_taps=KERNEL_SIZE, table_tap=kernel_col)
             yield tap, rows, inside, weight, corner
 
@@ -290,9 +221,10 @@ def _row_corners(sample_y, sample_x, kernel_row):
 def _deform_rows(inputs_flat, kernel_rows, sample_y, sample_x, mask):
     """Deformable sum with the tap projections formed one kernel row at a time.
 
-    Same result as ``_sample_projected(project_taps(...))`` but the projected table is never
-    held for all 9 taps: each loop step projects its kernel row (``[B*H*W*3, C_out]``, a third
-    of the memory) and gathers its 12 (tap, corner) terms from it.
+    The projected table (``P[pixel, k, :] = inputs[pixel] @ kernel[k]``, see the module
+    docstring) is never held for all 9 taps: each loop step projects its kernel row
+    (``[B*H*W*3, C_out]``, a third of the memory) and gathers its 12 (tap, corner) terms from
+    it. (The 9-tap table version is ``benchmarks/bench_dcn.py``'s ``scan`` variants.)
 
     Args:
       inputs_flat: ``[B*H*W, C_in]``.
@@ -308,7 +240,7 @@ def _deform_rows(inputs_flat, kernel_rows, sample_y, sample_x, mask):
         table = _row_table(inputs_flat, kernel_rows, kernel_row)
         for tap, rows, inside, weight, _ in _row_corners(sample_y, sample_x, kernel_row):
             corner_weight = jnp.where(inside, weight * mask[tap], 0.0)
-            out = out + _gather_rows(table, rows).astype(_F32) * corner_weight[..., None]
+            out = out + gather_rows(table, rows).astype(_F32) * corner_weight[..., None]
         return out, None
 
     out = jnp.zeros((batch, height, width, out_channels), _F32)
@@ -322,8 +254,12 @@ def _deform_rows_fwd(inputs_flat, kernel_rows, sample_y, sample_x, mask):
 
 
 def _deform_rows_bwd(residuals, out_grad):
-    """As :func:`_sample_projected_bwd`, one kernel row at a time (tables recomputed).
+    """Table gradient by in-place scatter-add; coordinate / mask gradients from corner dots,
+    one kernel row at a time (tables recomputed).
 
+    With ``d_c = <table[row_c], out_grad>`` for the 4 corners (0 when outside) and the
+    fractions ``fy, fx``: ``d mask = sum_c w_c d_c``,
+    ``d y = mask * ((1 - fx)(d_10 - d_00) + fx (d_11 - d_01))`` and symmetrically for ``x``.
     Two independent scans over the kernel rows: corner dot products (offset and mask
     gradients) and in-place scatter-adds into the row's table gradient, which is folded into
     the input and kernel gradients by two matmuls before the next row.
@@ -334,7 +270,7 @@ def _deform_rows_bwd(residuals, out_grad):
 
     def row_corner_dots(all_dots, kernel_row):
         table = _row_table(inputs_flat, kernel_rows, kernel_row)
-        dots = [jnp.where(inside, _dot_last_axis(_gather_rows(table, rows).astype(_F32), out_grad), 0.0)
+        dots = [jnp.where(inside, dot_last_axis(gather_rows(table, rows).astype(_F32), out_grad), 0.0)
                 for _, rows, inside, _, _ in _row_corners(sample_y, sample_x, kernel_row)]
         dots = jnp.stack(dots).reshape(KERNEL_SIZE, len(CORNERS), *out_grad.shape[:-1])
         return lax.dynamic_update_index_in_dim(all_dots, dots, kernel_row, 0), None
@@ -344,7 +280,7 @@ def _deform_rows_bwd(residuals, out_grad):
         table_grad = jnp.zeros(table_shape, _F32)
         for tap, rows, inside, weight, _ in _row_corners(sample_y, sample_x, kernel_row):
             updates = jnp.where(inside, weight * mask[tap], 0.0)[..., None] * out_grad
-            table_grad = _scatter_add_rows(table_grad, rows, updates)
+            table_grad = scatter_add_rows(table_grad, rows, updates)
         table_grad = table_grad.reshape(inputs_flat.shape[0], -1).astype(inputs_flat.dtype)
         inputs_grad = inputs_grad + jnp.dot(table_grad, kernel_rows[kernel_row].T).astype(_F32)
         return inputs_grad, jnp.dot(inputs_flat.T, table_grad)
@@ -371,24 +307,32 @@ def _deform_rows_bwd(residuals, out_grad):
 _deform_rows.defvjp(_deform_rows_fwd, _deform_rows_bwd)
 
 
-def project_taps(inputs: jax.Array, kernel: jax.Array) -> jax.Array:
-    """The per-tap projections ``inputs @ kernel[k]`` as a row table.
+def _deform_gathers(inputs, kernel, sample_y, sample_x, mask):
+    """The plain-XLA deformable sum: the table ``P[pixel * 9 + k] = inputs[pixel] @ kernel[k]``
+    (one matmul), then the 36 (tap, corner) gathers times their weights summed in one
+    expression, differentiated by autodiff (scatter-adds into the table gradient). XLA:GPU/TPU
+    fuse the gathers into the sum.
 
     Args:
-      inputs: ``[B, H, W, C_in]``.
-      kernel: ``[3, 3, C_in, C_out]``.
-
+      inputs: ``[B, H, W, C_in]``; kernel ``[3, 3, C_in, C_out]``; sample_y, sample_x, mask:
+        ``[9, B, H, W]`` float32 (tap-major).
     Returns:
-      ``[B*H*W*9, C_out]`` with row ``pixel * 9 + k`` = ``inputs[pixel] @ kernel[k // 3, k % 3]``.
+      ``[B, H, W, C_out]`` float32.
     """
     in_channels, out_channels = kernel.shape[2:]
     taps_kernel = kernel.reshape(NUM_TAPS, in_channels, out_channels).transpose(1, 0, 2)
-    projected = jnp.dot(inputs.reshape(-1, in_channels),
-                        taps_kernel.reshape(in_channels, NUM_TAPS * out_channels).astype(inputs.dtype))
-    return projected.reshape(-1, out_channels)
+    table = jnp.dot(inputs.reshape(-1, in_channels),
+                    taps_kernel.reshape(in_channels, NUM_TAPS * out_channels)).reshape(-1, out_channels)
+    out = 0.0
+    for tap in range(NUM_TAPS):
+        for row_step, col_step in CORNERS:
+            rows, inside, weight = corner_term(sample_y, sample_x, tap, row_step, col_step)
+            corner_weight = jnp.where(inside, weight * mask[tap], 0.0)
+            out = out + gather_rows(table, rows).astype(_F32) * corner_weight[..., None]
+    return out
 
 
-def _tap_major(per_tap: jax.Array) -> jax.Array:
+def tap_major(per_tap: jax.Array) -> jax.Array:
     """``[B, H, W, 9]`` -> float32 ``[9, B, H, W]`` (each tap's plane contiguous)."""
     return jnp.moveaxis(per_tap.astype(_F32), -1, 0)
 
@@ -399,6 +343,7 @@ def deform_conv2d(
     mask: jax.Array,
     kernel: jax.Array,
     bias: jax.Array | None = None,
+    forms: OpForms = CPU_TUNED,
 ) -> jax.Array:
     """Modulated deformable 3x3 convolution (stride 1, padding 1), torchvision semantics.
 
@@ -413,6 +358,8 @@ def deform_conv2d(
       mask: ``[B, H, W, 9]`` modulation (already sigmoided).
       kernel: ``[3, 3, C_in, C_out]``.
       bias: optional ``[C_out]``.
+      forms: ``forms.dcn`` picks the row-gather loops with their hand-written VJP
+        (``cpu_tuned``) or plain gathers with autodiff (``xla``, :func:`_deform_gathers`).
 
     Returns:
       ``[B, H, W, C_out]`` in ``inputs.dtype``.
@@ -420,11 +367,15 @@ def deform_conv2d(
     _check_shapes(inputs, offsets, mask, kernel)
     inputs, kernel = jnp.asarray(inputs), jnp.asarray(kernel)  # numpy params outside jit too
     sample_y, sample_x = tap_sample_coordinates(offsets)
-    in_channels, out_channels = kernel.shape[2:]
-    kernel_rows = kernel.transpose(0, 2, 1, 3).reshape(KERNEL_SIZE, in_channels,
-                                                       KERNEL_SIZE * out_channels)
-    out = _deform_rows(inputs.reshape(-1, in_channels), kernel_rows.astype(inputs.dtype),
-                       _tap_major(sample_y), _tap_major(sample_x), _tap_major(mask))
+    taps = tap_major(sample_y), tap_major(sample_x), tap_major(mask)
+    if forms.tuned("dcn"):
+        in_channels, out_channels = kernel.shape[2:]
+        kernel_rows = kernel.transpose(0, 2, 1, 3).reshape(KERNEL_SIZE, in_channels,
+                                                           KERNEL_SIZE * out_channels)
+        out = _deform_rows(inputs.reshape(-1, in_channels), kernel_rows.astype(inputs.dtype),
+                           *taps)
+    else:
+        out = _deform_gathers(inputs, kernel.astype(inputs.dtype), *taps)
     if bias is not None:
         out = out + bias.astype(_F32)
     return out.astype(inputs.dtype)
@@ -445,11 +396,13 @@ class DeformConv2d(nn.Module):
       features: output channels.
       dtype: compute dtype (e.g. ``jnp.bfloat16``); coordinates and masks are float32.
       param_dtype: parameter dtype.
+      ops: op forms (:mod:`ctmvs_jax.op_forms`) of the DCN and of its offset conv; None: "auto".
     """
 
     features: int
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    ops: OpForms | str | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -458,7 +411,8 @@ class DeformConv2d(nn.Module):
         offset_mask = Conv(
             OFFSET_MASK_CHANNELS, (KERNEL_SIZE, KERNEL_SIZE), padding=((PADDING, PADDING),) * 2,
             use_bias=True, kernel_init=nn.initializers.zeros, bias_init=nn.initializers.zeros,
-            dtype=self.dtype, param_dtype=self.param_dtype, name="conv_offset_mask")(x)
+            dtype=self.dtype, param_dtype=self.param_dtype, ops=self.ops,
+            name="conv_offset_mask")(x)
         offsets = offset_mask[..., :OFFSET_CHANNELS].astype(_F32)
         mask = jax.nn.sigmoid(offset_mask[..., OFFSET_CHANNELS:].astype(_F32))
         # torchvision / DCNv2 init: U(-1/sqrt(fan_in), 1/sqrt(fan_in)), fan_in = 9 * C_in.
@@ -466,4 +420,4 @@ class DeformConv2d(nn.Module):
                             (KERNEL_SIZE, KERNEL_SIZE, in_channels, self.features), self.param_dtype)
         bias = self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype)
         return deform_conv2d(x.astype(self.dtype), offsets, mask, kernel.astype(self.dtype),
-                             bias.astype(self.dtype))
+                             bias.astype(self.dtype), resolve_ops(self.ops))

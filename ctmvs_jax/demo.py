@@ -17,7 +17,6 @@ quickstart notebook does):
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from pathlib import Path
 from typing import Mapping
@@ -40,7 +39,7 @@ COMPARED = (("depth_metrics", "abs_err", "depth abs error (mm)"),
             ("fusion", "total_points", "fused points"))
 
 __all__ = ["DEMO_CHECKPOINT", "DEMO_SEED", "demo_checkpoint", "make_demo_scene",
-           "export_checkpoint", "compare_runs", "run_demo"]
+           "export_checkpoint", "compare_runs", "gt_depth_cloud", "run_demo"]
 
 
 def demo_checkpoint() -> Path:
@@ -59,7 +58,7 @@ def make_demo_scene(root: str | os.PathLike, seed: int = DEMO_SEED, height: int 
     """A synthetic scene in the DTU-eval layout under ``root`` (``scan{seed}``, GT cloud in
     ``Points/stl``) plus its GT depth maps ``scan{seed}/depth_gt/{vid:08}.pfm``. Returns ``root``."""
     from ctmvs_jax.data import synthetic
-    from ctmvs_jax.inference import write_pfm_atomic
+    from ctmvs_jax.scene_outputs import write_pfm_atomic
 
     root = Path(root)
     scene = synthetic.generate_scene(seed, height=height, width=width, num_views=num_views)
@@ -74,12 +73,11 @@ def export_checkpoint(checkpoint: str | os.PathLike, out: str | os.PathLike = DE
                       model_config=None) -> Path:
     """Write the variables of a ``train.py`` checkpoint (a run's ``checkpoints`` folder = its
     latest step, or one ``<step>`` folder) as an official-name state_dict ``.npz`` (atomic)."""
-    from ctmvs_jax import inference
+    from ctmvs_jax import weights
     from ctmvs_jax.config import get_preset
 
     model_config = model_config or get_preset("synthetic").model
-    variables = inference.load_variables(checkpoint, model_config)
-    inference.save_variables_npz(out, variables)
+    weights.save_variables_npz(out, weights.load_variables(checkpoint, model_config))
     return Path(out)
 
 
@@ -89,71 +87,130 @@ def _pick(record: Mapping, section: str, key: str):
     return None if value is None or not np.isfinite(float(value)) else float(value)
 
 
-def compare_runs(trained: Mapping, untrained: Mapping, scan: str) -> dict[str, dict]:
-    """``{label: {"trained", "untrained"}}`` of :data:`COMPARED` from two eval summaries."""
+def compare_runs(trained: Mapping, untrained: Mapping, scan: str,
+                 gt_depth: Mapping | None = None) -> dict[str, dict]:
+    """``{label: {"trained", "untrained"[, "gt_depth"]}}`` of :data:`COMPARED` from two eval
+    summaries (and the GT-depth fusion record of :func:`gt_depth_cloud`)."""
     rows = {}
     for section, key, label in COMPARED:
         rows[label] = {"trained": _pick(trained["per_scan"][scan], section, key),
                        "untrained": _pick(untrained["per_scan"][scan], section, key)}
+        if gt_depth is not None:
+            rows[label]["gt_depth"] = _pick(gt_depth, section, key)
     return rows
 
 
-def _comparison_markdown(rows: Mapping[str, Mapping], scan: str) -> str:
-    lines = [f"# Demo on {scan}: shipped checkpoint vs the same network untrained", "",
-             "| metric | trained | untrained |", "|---|---:|---:|"]
+COLUMNS = (("trained", "shipped checkpoint"), ("untrained", "untrained"),
+           ("gt_depth", "GT depth maps, same fusion"))
+
+
+def _comparison_markdown(rows: Mapping[str, Mapping], scan: str, size: str = "") -> str:
+    columns = [(k, label) for k, label in COLUMNS if any(k in v for v in rows.values())]
+    lines = [f"# Demo on {scan}{f' ({size})' if size else ''}: shipped checkpoint vs the same "
+             f"network untrained vs the GT depth maps through the same fusion", "",
+             "| metric | " + " | ".join(label for _, label in columns) + " |",
+             "|---|" + "---:|" * len(columns)]
 
     def cell(value):
         return "n/a" if value is None else f"{value:.4g}"
 
     for label, values in rows.items():
-        lines.append(f"| {label} | {cell(values['trained'])} | {cell(values['untrained'])} |")
+        lines.append(f"| {label} | " + " | ".join(cell(values.get(k)) for k, _ in columns) + " |")
     return "\n".join(lines) + "\n"
+
+
+def gt_depth_cloud(data_root: str | os.PathLike, scan: str, fusion_config,
+                   out_dir: str | os.PathLike) -> dict:
+    """The scene's GT depth maps (``scan/depth_gt``, confidence 1) through ``fusion_config``'s
+    fusion and the same DTU-style cloud metrics: the reference point of what a perfect network
+    would reach with this fusion. Writes ``out_dir/{scan}.ply``; returns ``{"metrics": {...},
+    "fusion": {"total_points": n}}``."""
+    from ctmvs_jax import fusion
+    from ctmvs_jax.data import io as mvs_io
+    from ctmvs_jax.evaluation import dtu_scan_number, evaluate_dtu_scan
+    from ctmvs_jax.ply import write_ply
+
+    scan_dir = Path(data_root) / scan
+    pairs = [(ref, list(srcs)) for ref, srcs, _ in mvs_io.read_pair(scan_dir / "pair.txt")
+             if len(srcs)]
+    views = sorted({v for ref, srcs in pairs for v in [ref, *srcs]})
+    cams = [mvs_io.read_cam(scan_dir / "cams" / f"{v:08d}_cam.txt") for v in views]
+    depths = np.stack([mvs_io.read_pfm(scan_dir / "depth_gt" / f"{v:08d}.pfm")[0] for v in views])
+    images = np.stack([mvs_io.read_image(next((scan_dir / "images").glob(f"{v:08d}.*")))
+                       for v in views])
+    index = {v: i for i, v in enumerate(views)}
+    pairs = [(index[ref], [index[s] for s in srcs]) for ref, srcs in pairs]
+    result = fusion.fuse(depths, np.ones_like(depths), images,
+                         np.stack([c.intrinsic for c in cams]),
+                         np.stack([c.extrinsic for c in cams]), pairs, method=None,
+                         config=fusion_config)
+    ply = Path(out_dir) / f"{scan}.ply"
+    write_ply(ply, result.points, result.colors)
+    metrics = evaluate_dtu_scan(ply, dtu_scan_number(scan), data_root)
+    return {"metrics": metrics, "fusion": {"total_points": int(len(result.points))}}
 
 
 def run_demo(out_dir: str | os.PathLike, checkpoint: str | os.PathLike | None = None,
              overrides: list[str] | None = None, *, compare_untrained: bool = True,
-             progress: bool = True, fusion: str = "normal") -> dict:
-    """Generate the demo scene into ``out_dir/data`` and evaluate it into ``out_dir``.
+             progress: bool = True, fusion: str | None = None, overwrite: bool = False,
+             height: int = DEMO_HEIGHT, width: int = DEMO_WIDTH) -> dict:
+    """Generate the demo scene (``height x width``) into ``out_dir/data`` and evaluate it into
+    ``out_dir``.
 
-    ``synthetic`` preset, ``fusion`` fusion, depth metrics against the GT depth maps and
+    ``synthetic`` preset (``overrides``: ``section.field=value``, :mod:`ctmvs_jax.overrides`), its
+    fusion (normal) or ``fusion``'s official thresholds, depth metrics against the GT depth maps and
     DTU-style cloud metrics against the GT cloud. ``checkpoint`` defaults to the shipped one.
     With ``compare_untrained`` the same network with fresh (untrained) weights is evaluated into
-    ``out_dir/untrained`` and ``out_dir/demo_comparison.{json,md}`` put both side by side.
+    ``out_dir/untrained``, the scene's GT depth maps are fused the same way
+    (:func:`gt_depth_cloud`, into ``out_dir/gt_depth``), and ``out_dir/demo_comparison.{json,md}``
+    put the three side by side.
+    A folder that holds an earlier run is refused unless ``overwrite``
+    (:func:`ctmvs_jax.evaluation.run_evaluation`).
 
     Returns:
       the trained run's eval summary, with ``"comparison"`` added when compared.
     """
-    from ctmvs_jax import inference
-    from ctmvs_jax.config import apply_overrides, get_preset
-    from ctmvs_jax.fusion import FusionConfig
-    from ctmvs_jax.metrics import atomic_write_bytes
+    from ctmvs_jax import weights
+    from ctmvs_jax.atomic import atomic_write_bytes, write_json
+    from ctmvs_jax.config import evaluation_config, fusion_preset, get_preset
+    from ctmvs_jax.evaluation import run_evaluation
+    from ctmvs_jax.overrides import apply_overrides
+    from ctmvs_jax.predictor import Predictor
 
     out_dir = Path(out_dir)
-    data = make_demo_scene(out_dir / "data")
-    config = apply_overrides(get_preset("synthetic"), list(overrides or []))
-    config = dataclasses.replace(config, data=dataclasses.replace(config.data, root=str(data)))
-    fusion_config = FusionConfig.dtu(fusion)
+    data = make_demo_scene(out_dir / "data", height=height, width=width)
+    config = get_preset("synthetic")
+    if fusion is not None:
+        config = dataclasses.replace(config, fusion=fusion_preset(fusion))
+    config = apply_overrides(config, list(overrides or []))
+    config = evaluation_config(dataclasses.replace(config, data=dataclasses.replace(
+        config.data, root=str(data), max_h=height, max_w=width)))
+    fusion_config = config.fusion
     checkpoint = Path(checkpoint) if checkpoint is not None else demo_checkpoint()
     scan = f"scan{DEMO_SEED}"
 
-    def evaluate(predictor, folder: Path, label: str) -> dict:
-        return inference.run_evaluation(
+    def evaluate(predictor, folder: Path, label: str, provenance: dict) -> dict:
+        return run_evaluation(
             config, folder, variables=None, predictor=predictor, fusion_config=fusion_config,
-            scans=[scan], progress=progress, extra_summary={"weights": label})
+            scans=[scan], progress=progress, extra_summary={"weights": label},
+            weights=provenance, overwrite=overwrite)
 
-    predictor = inference.Predictor(inference.load_variables(checkpoint, config.model),
-                                    config.model)
-    summary = evaluate(predictor, out_dir, str(checkpoint))
+    loaded = weights.read_weights(checkpoint, config.model)
+    predictor = Predictor(loaded.variables, config.model)
+    summary = evaluate(predictor, out_dir, str(checkpoint), loaded.provenance)
     if not compare_untrained:
         return summary
     # The same compiled network with fresh weights (PyTorch's default initialisation).
-    untrained_predictor = predictor.with_variables(
-        inference.random_variables(config.model, seed=config.train.seed))
+    seed = config.train.seed
+    untrained_predictor = predictor.with_variables(weights.random_variables(config.model, seed))
     untrained = evaluate(untrained_predictor, out_dir / "untrained",
-                         "untrained (PyTorch-default initialisation)")
-    rows = compare_runs(summary, untrained, scan)
-    atomic_write_bytes(out_dir / "demo_comparison.json", json.dumps(rows, indent=2).encode())
-    atomic_write_bytes(out_dir / "demo_comparison.md", _comparison_markdown(rows, scan).encode())
+                         "untrained (PyTorch-default initialisation)",
+                         {"checkpoint": None, "random_weights": True, "seed": seed})
+    gt = gt_depth_cloud(data, scan, fusion_config, out_dir / "gt_depth")
+    rows = compare_runs(summary, untrained, scan, gt)
+    write_json(out_dir / "demo_comparison.json", rows)
+    atomic_write_bytes(out_dir / "demo_comparison.md",
+                       _comparison_markdown(rows, scan, f"{height}x{width}").encode())
     summary["comparison"] = rows
     return summary
 

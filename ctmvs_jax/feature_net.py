@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from ctmvs_jax.deform_conv import DeformConv2d
 from ctmvs_jax.geometry import upsample_nearest2x
 from ctmvs_jax.layers import BatchNorm, Conv, ConvBnReLU
+from ctmvs_jax.op_forms import OpForms
 
 
 class FeatureNet(nn.Module):
@@ -33,10 +34,12 @@ class FeatureNet(nn.Module):
     axis_name: str | None = None
     dtype: Any = jnp.float32
     remat_heads: bool = False
+    ops: OpForms | str | None = None  # op forms (ctmvs_jax.op_forms); None: "auto"
 
     def _conv(self, name, features, kernel, stride=1):
         return ConvBnReLU(features, kernel, stride, kernel // 2, ndim=2, bn_decay=self.bn_decay,
-                          bn_eps=self.bn_eps, axis_name=self.axis_name, dtype=self.dtype, name=name)
+                          bn_eps=self.bn_eps, axis_name=self.axis_name, dtype=self.dtype, ops=self.ops,
+                          name=name)
 
     def _bn(self, name):
         return BatchNorm(self.bn_decay, self.bn_eps, self.axis_name, self.dtype, name=name)
@@ -45,9 +48,9 @@ class FeatureNet(nn.Module):
         inner = x.shape[-1]
         x = self._conv(f"{prefix}_0", inner, first_kernel)(x, train, groups)
         for dcn_index in (1, 4):
-            x = DeformConv2d(inner, dtype=self.dtype, name=f"{prefix}_{dcn_index}")(x)
+            x = DeformConv2d(inner, dtype=self.dtype, ops=self.ops, name=f"{prefix}_{dcn_index}")(x)
             x = nn.relu(self._bn(f"{prefix}_{dcn_index + 1}")(x, train, groups))
-        return DeformConv2d(out_channels, dtype=self.dtype, name=f"{prefix}_7")(x)
+        return DeformConv2d(out_channels, dtype=self.dtype, ops=self.ops, name=f"{prefix}_7")(x)
 
     @nn.compact
     def __call__(self, images: jax.Array, train: bool = False, groups: int = 1):
@@ -66,10 +69,10 @@ class FeatureNet(nn.Module):
         head = (nn.remat(FeatureNet._head, static_argnums=(1, 3, 4, 5, 6)) if self.remat_heads
                 else FeatureNet._head)
         stage1 = head(self, "out1", conv2, 1, 4 * c, train, groups)
-        inner = upsample_nearest2x(conv2) + Conv(4 * c, (1, 1), dtype=self.dtype,
+        inner = upsample_nearest2x(conv2) + Conv(4 * c, (1, 1), dtype=self.dtype, ops=self.ops,
                                                      name="inner1")(conv1)
         stage2 = head(self, "out2", inner, 3, 2 * c, train, groups)
-        inner = upsample_nearest2x(inner) + Conv(4 * c, (1, 1), dtype=self.dtype,
+        inner = upsample_nearest2x(inner) + Conv(4 * c, (1, 1), dtype=self.dtype, ops=self.ops,
                                                      name="inner2")(conv0)
         stage3 = head(self, "out3", inner, 3, c, train, groups)
         return stage1, stage2, stage3

@@ -25,11 +25,6 @@ def compose_projection(proj_matrices: jax.Array) -> jax.Array:
     return extrinsic.at[..., :3, :4].set(top)
 
 
-def scale_intrinsics(proj_matrices: jax.Array, factor: float) -> jax.Array:
-    """Multiply rows 0-1 of the intrinsic slot by ``factor`` (how the loaders derive stages 2/3)."""
-    return proj_matrices.at[..., 1, :2, :].multiply(factor)
-
-
 def _resize_axis(x: jax.Array, axis: int, out_size: int) -> jax.Array:
     """Linear resize along one axis with ``align_corners=False`` (half-pixel centres), no antialias.
 

@@ -1,244 +1,31 @@
-"""Layers with PyTorch's exact semantics: BatchNorm (per-call statistics, synchronised across
-devices), Conv/Deconv 2D/3D + BatchNorm + ReLU.
+"""Flax layers with PyTorch's exact semantics: BatchNorm (per-call statistics, synchronised
+across devices), Conv/Deconv 2D/3D + BatchNorm + ReLU.
 
 All layers are channels-last: 2D inputs ``[B, H, W, C]``, 3D inputs ``[B, D, H, W, C]``.
 Kernels are stored in Flax layout ``[k..., C_in, C_out]``; transposed convolutions store
-``kernel[k..., i, o] = W_torch[i, o, k...]`` (no flip), see :func:`conv_transpose_subpixel`.
+``kernel[k..., i, o] = W_torch[i, o, k...]`` (no flip).
 
-How the convolutions are computed (each rewrite is exact, tested against the plain op in values
-and gradients; the numbers are XLA:CPU on 2 cores, see ``benchmarks/bench_train.py``):
-
-- 3D convolutions: depth taps folded into the channels of one 2D convolution
-  (:func:`conv3d_depth_folded`), 8-10x faster than XLA's 3D convolution.
-- Transposed convolutions: sub-pixel phases of stride-1 convolutions
-  (:func:`conv_transpose_subpixel`) instead of XLA's zero-dilated form (80-90x slower).
-- 2D kernel gradients: matrix products tap by tap (:func:`conv2d_kernel_grad`) instead of
-  XLA's transposed convolution, which uses the small batch as its feature dimension (4-9x
-  slower at CT-MVSNet's shapes: 0.34 s instead of 2.9 s for a full-resolution DCN offset conv
-  over 5 views at 256x320).
-- The hand-written backward passes order XLA's schedule with data dependencies
-  (:func:`add_dependency`): recomputations happen in the backward pass and kernel gradients
-  right away, not at the end of the step while their operands wait in memory.
+The convolutions themselves are :mod:`ctmvs_jax.conv_ops` (CPU-tuned rewrites or plain XLA
+ops); every layer takes ``ops`` (an :class:`~ctmvs_jax.op_forms.OpForms`, a spec string, or
+``None`` = ``"auto"``: by ``jax.default_backend()``) choosing the form per op family.
 """
 
 from __future__ import annotations
 
-import functools
-import itertools
+import math
 from typing import Any, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
+
+# Re-exported: the functional forms (tests and benchmarks import them from here too).
+from ctmvs_jax.conv_ops import (add_dependency, conv, conv2d_kernel_grad,  # noqa: F401
+                                conv3d_depth_folded, conv_nd, conv_transpose,
+                                conv_transpose_dilated, conv_transpose_subpixel)
+from ctmvs_jax.op_forms import OpForms, resolve_ops
 
 Dtype = Any
-
-
-def _spatial_dims(ndim: int) -> str:
-    return {4: "HW", 5: "DHW"}[ndim]
-
-
-def _xla_conv(x: jax.Array, kernel: jax.Array, strides: Sequence[int],
-              padding: Sequence[tuple[int, int]]) -> jax.Array:
-    spatial = _spatial_dims(x.ndim)
-    dimension_numbers = ("N" + spatial + "C", spatial + "IO", "N" + spatial + "C")
-    return jax.lax.conv_general_dilated(
-        x, kernel, window_strides=tuple(strides), padding=tuple(padding),
-        dimension_numbers=dimension_numbers)
-
-
-def conv_nd(x: jax.Array, kernel: jax.Array, strides: Sequence[int],
-            padding: Sequence[tuple[int, int]], weight_grad: str = "dot") -> jax.Array:
-    """Plain channels-last convolution (cross-correlation), ``x [B, *S, C_in]``,
-    ``kernel [*k, C_in, C_out]``.
-
-    ``weight_grad="dot"`` (2D only): same forward and input gradient, but the kernel gradient is
-    computed by :func:`conv2d_kernel_grad` (matrix products) instead of XLA's transposed
-    convolution, which XLA:CPU runs 4-9x slower when the batch is small (it uses the batch as the
-    feature dimension: 1-5 images here). ``"xla"``: plain autodiff.
-    """
-    if weight_grad not in ("dot", "xla"):
-        raise ValueError(f"weight_grad: expected 'dot' or 'xla', got {weight_grad!r}")
-    strides = tuple(int(s) for s in strides)
-    padding = tuple((int(lo), int(hi)) for lo, hi in padding)
-    if x.ndim == 4 and weight_grad == "dot":
-        return _conv2d_dot_kernel_grad(x, kernel, strides, padding)
-    return _xla_conv(x, kernel, strides, padding)
-
-
-def _with_scheduled_vjp(forward, kernel_grad=None):
-    """``forward(x, kernel, *static)`` with a hand-written VJP that keeps only ``x`` and
-    ``kernel``, recomputes what it needs in the backward pass and orders XLA's schedule
-    (:func:`add_dependency`): the recomputation waits for the output gradient and the input
-    gradient waits for the kernel gradient.
-
-    ``kernel_grad(x, out_grad, kernel, *static)`` computes the kernel gradient; without it,
-    autodiff of ``forward`` gives both gradients.
-    """
-
-    @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
-    def wrapped(x, kernel, first_static, second_static):
-        return forward(x, kernel, first_static, second_static)
-
-    def wrapped_fwd(x, kernel, first_static, second_static):
-        return forward(x, kernel, first_static, second_static), (x, kernel)
-
-    def wrapped_bwd(first_static, second_static, residuals, out_grad):
-        x, kernel = residuals
-        x = add_dependency(x, out_grad)  # recompute here, not in (or merged with) the forward
-        if kernel_grad is None:
-            _, vjp = jax.vjp(lambda x, k: forward(x, k, first_static, second_static), x, kernel)
-            x_grad, k_grad = vjp(out_grad)
-        else:
-            _, vjp = jax.vjp(lambda x: forward(x, kernel, first_static, second_static), x)
-            (x_grad,) = vjp(out_grad)
-            k_grad = kernel_grad(x, out_grad, kernel, first_static, second_static)
-        return add_dependency(x_grad, k_grad), k_grad.astype(kernel.dtype)
-
-    wrapped.defvjp(wrapped_fwd, wrapped_bwd)
-    return wrapped
-
-
-_conv2d_dot_kernel_grad = _with_scheduled_vjp(
-    _xla_conv, lambda x, out_grad, kernel, strides, padding: conv2d_kernel_grad(
-        x, out_grad, kernel.shape[:2], strides, padding))
-
-
-def conv2d_kernel_grad(x: jax.Array, out_grad: jax.Array, kernel_size: Sequence[int],
-                       strides: Sequence[int], padding: Sequence[tuple[int, int]]) -> jax.Array:
-    """Gradient of a 2D convolution with respect to its kernel, as matrix products.
-
-    ``dW[i, j] = sum_p x_pad[s * p + (i, j)]^T dy[p]`` over all batch and output pixels ``p``:
-    one ``[C_in, P] x [P, C_out]`` product per tap, taps in a loop (``lax.map``) so that only
-    one tap's shifted operand is alive at a time (XLA would otherwise schedule every tap's copy
-    at once: 9 full-resolution copies per layer). The shifted operand is the input window, or,
-    when ``C_in > 2 * C_out`` and the stride is 1, the output gradient placed at the tap's
-    offset in a zero ``[B, H_pad, W_pad, C_out]`` array (shifting the narrower operand); when
-    all taps' shifted output gradients together are no larger than the input, they are
-    concatenated and the taps become one ``[C_in, P'] x [P', taps * C_out]`` product.
-    Accumulates in float32.
-
-    Args:
-      x: ``[B, H, W, C_in]``; out_grad: ``[B, H', W', C_out]``; kernel_size ``(k_h, k_w)``.
-    Returns:
-      ``[k_h, k_w, C_in, C_out]`` float32.
-    """
-    kernel_h, kernel_w = kernel_size
-    stride_h, stride_w = strides
-    batch, in_channels = x.shape[0], x.shape[-1]
-    _, out_h, out_w, out_channels = out_grad.shape
-    padded = jnp.pad(x, ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0)))
-    contract_rows = (((0,), (0,)), ((), ()))
-    shift_out_grad = in_channels > 2 * out_channels and (stride_h, stride_w) == (1, 1)
-    padded_rows = padded.reshape(-1, in_channels)
-    out_rows = out_grad.reshape(-1, out_channels)
-
-    def tap_grad(tap):
-        i, j = tap // kernel_w, tap % kernel_w
-        if shift_out_grad:
-            placed = jax.lax.dynamic_update_slice(
-                jnp.zeros(padded.shape[:3] + (out_channels,), out_grad.dtype), out_grad,
-                (0, i, j, 0))
-            return jax.lax.dot_general(padded_rows, placed.reshape(-1, out_channels),
-                                       contract_rows, preferred_element_type=jnp.float32)
-        window = jax.lax.dynamic_slice(
-            padded, (0, i, j, 0),
-            (batch, stride_h * (out_h - 1) + 1, stride_w * (out_w - 1) + 1, in_channels))
-        window = window[:, ::stride_h, ::stride_w].reshape(-1, in_channels)
-        return jax.lax.dot_general(window, out_rows, contract_rows,
-                                   preferred_element_type=jnp.float32)
-
-    num_taps = kernel_h * kernel_w
-    if num_taps == 1:
-        return tap_grad(0)[None, None]
-    if shift_out_grad and num_taps * out_channels <= in_channels:
-        # All shifted output gradients side by side are no larger than the input: one product.
-        pad_h, pad_w = padded.shape[1:3]
-        shifted = jnp.concatenate(
-            [jnp.pad(out_grad, ((0, 0), (i, pad_h - out_h - i), (j, pad_w - out_w - j), (0, 0)))
-             for i in range(kernel_h) for j in range(kernel_w)], axis=-1)
-        grad = jax.lax.dot_general(padded_rows, shifted.reshape(-1, num_taps * out_channels),
-                                   contract_rows, preferred_element_type=jnp.float32)
-        return grad.reshape(in_channels, kernel_h, kernel_w, out_channels).transpose(1, 2, 0, 3)
-    taps = jax.lax.map(tap_grad, jnp.arange(num_taps))
-    return taps.reshape(kernel_h, kernel_w, in_channels, out_channels)
-
-
-def _conv3d_depth_folded(x: jax.Array, kernel: jax.Array, strides: Sequence[int],
-                         padding: Sequence[tuple[int, int]]) -> jax.Array:
-    """3D convolution computed as one 2D convolution over (H, W) with the depth taps folded
-    into the channels.
-
-    The ``k_d`` depth-shifted (and depth-strided) copies of the input are concatenated along the
-    channels and the batch absorbs the output depth: ``[B, D, H, W, C] -> [B*D', H, W, k_d*C]``,
-    then a 2D conv with the kernel reshaped to ``[k_h, k_w, k_d*C, C_out]``. Same sums, same
-    result (up to summation order) as ``conv_nd``. With CT-MVSNet's small channel counts
-    (8-64) XLA's CPU backend runs this ~8-10x faster than its 3D convolution, forward and
-    backward; it costs ``k_d`` times the input's memory.
-
-    Args:
-      x: ``[B, D, H, W, C]``; kernel: ``[k_d, k_h, k_w, C, C_out]``.
-    Returns:
-      ``[B, D', H', W', C_out]``.
-    """
-    batch, depth, height, width, channels = x.shape
-    kd, kh, kw, _, out_channels = kernel.shape
-    stride_d = strides[0]
-    padded = jnp.pad(x, ((0, 0), padding[0], (0, 0), (0, 0), (0, 0)))
-    out_depth = (padded.shape[1] - kd) // stride_d + 1
-    limit = stride_d * (out_depth - 1) + 1
-    stacked = jnp.concatenate([padded[:, a:a + limit:stride_d] for a in range(kd)], axis=-1)
-    stacked = stacked.reshape(batch * out_depth, height, width, kd * channels)
-    folded_kernel = kernel.transpose(1, 2, 0, 3, 4).reshape(kh, kw, kd * channels, out_channels)
-    # XLA's own kernel gradient: with the depth in the batch it is the faster one here.
-    y = conv_nd(stacked, folded_kernel, strides[1:], padding[1:], weight_grad="xla")
-    return y.reshape(batch, out_depth, *y.shape[1:])
-
-
-def conv3d_depth_folded(x: jax.Array, kernel: jax.Array, strides: Sequence[int],
-                        padding: Sequence[tuple[int, int]]) -> jax.Array:
-    """3D convolution as one depth-folded 2D convolution (:func:`_conv3d_depth_folded`).
-
-    The ``k_d`` depth-shifted copies of the input are built and dropped inside the forward
-    pass and rebuilt in the backward pass (only ``x`` and ``kernel`` are kept for it), and the
-    input gradient waits for the kernel gradient (:func:`add_dependency`).
-
-    Args:
-      x: ``[B, D, H, W, C]``; kernel: ``[k_d, k_h, k_w, C, C_out]``.
-    Returns:
-      ``[B, D', H', W', C_out]``.
-    """
-    return _conv3d_folded_vjp(x, kernel, tuple(int(s) for s in strides),
-                              tuple((int(lo), int(hi)) for lo, hi in padding))
-
-
-_conv3d_folded_vjp = _with_scheduled_vjp(_conv3d_depth_folded)
-
-
-def add_dependency(value: jax.Array, *deps: jax.Array) -> jax.Array:
-    """``value + 0 * sum(deps)``: the same values, made data-dependent on ``deps``.
-
-    XLA:CPU removes optimisation barriers before scheduling, so only data dependencies order its
-    schedule. Used in the hand-written backward passes: (1) a backward pass's recomputation from
-    forward values (padding, shifted copies) is made to depend on the output gradient, so XLA
-    can neither merge it with the forward pass's identical computation nor hoist it into the
-    forward pass and keep the result alive until the backward pass; (2) the input gradient is
-    made to depend on the kernel gradient, so XLA computes the kernel gradient right away
-    instead of deferring it (and its operands) to the end of the backward pass. Values are
-    unchanged (``x + 0.0``) unless a dependency is non-finite, which makes the step non-finite
-    (the train step then skips it) rather than silently wrong.
-    """
-    total = sum(jnp.sum(d.astype(jnp.float32)) for d in deps)
-    return value + (0.0 * total).astype(value.dtype)
-
-
-def conv(x: jax.Array, kernel: jax.Array, strides: Sequence[int],
-         padding: Sequence[tuple[int, int]]) -> jax.Array:
-    """Channels-last convolution; 3D ones take the depth-folded fast path."""
-    if x.ndim == 5:
-        return conv3d_depth_folded(x, kernel, strides, padding)
-    return conv_nd(x, kernel, strides, padding)
 
 
 # PyTorch's default conv init (kaiming_uniform with a=sqrt(5)): U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
@@ -246,9 +33,20 @@ def conv(x: jax.Array, kernel: jax.Array, strides: Sequence[int],
 torch_default_kernel_init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
 
 
+def torch_default_bias_init(fan_in: int):
+    """PyTorch's default bias init of Conv and Linear layers: U(-1/sqrt(fan_in), 1/sqrt(fan_in))
+    with ``fan_in = C_in * prod(kernel_size)`` (``in_features`` for Linear)."""
+    bound = 1.0 / float(fan_in) ** 0.5
+
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+    return init
+
+
 class Conv(nn.Module):
     """Drop-in for ``flax.linen.Conv`` (same ``kernel``/``bias`` params) that routes through
-    :func:`conv` (the fast 3D path and the fast 2D kernel gradient) and initialises like
+    :func:`conv` (3D and kernel-gradient forms chosen by ``ops``) and initialises like
     PyTorch."""
 
     features: int
@@ -258,8 +56,9 @@ class Conv(nn.Module):
     use_bias: bool = True
     dtype: Dtype = jnp.float32
     kernel_init: Any = torch_default_kernel_init
-    bias_init: Any = nn.initializers.zeros
+    bias_init: Any = None  # None: PyTorch's U(+-1/sqrt(fan_in)) (torch_default_bias_init)
     param_dtype: Dtype = jnp.float32
+    ops: OpForms | str | None = None  # op forms (ctmvs_jax.op_forms); None: "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -267,130 +66,14 @@ class Conv(nn.Module):
         padding = self.padding if self.padding is not None else [(k // 2, k // 2) for k in self.kernel_size]
         kernel = self.param("kernel", self.kernel_init,
                             tuple(self.kernel_size) + (x.shape[-1], self.features), self.param_dtype)
-        y = conv(x.astype(self.dtype), kernel.astype(self.dtype), (self.strides,) * ndim, padding)
+        y = conv(x.astype(self.dtype), kernel.astype(self.dtype), (self.strides,) * ndim, padding,
+                 resolve_ops(self.ops))
         if self.use_bias:
-            bias = self.param("bias", self.bias_init, (self.features,), self.param_dtype)
+            fan_in = x.shape[-1] * math.prod(self.kernel_size)
+            bias_init = self.bias_init or torch_default_bias_init(fan_in)
+            bias = self.param("bias", bias_init, (self.features,), self.param_dtype)
             y = y + bias.astype(self.dtype)
         return y
-
-
-def _subpixel_taps(kernel_size: int, stride: int, padding: int, phase: int):
-    """For output phase ``a`` of a transposed conv, the kernel taps and input offsets it uses.
-
-    ``out[s*m + a] = sum_delta in[m + delta] * w[a + p - s*delta]``; returns the tap indices
-    ordered by increasing ``delta`` and the (low, high) zero padding of the input.
-    """
-    deltas = [d for d in range(-kernel_size, kernel_size + 1)
-              if 0 <= phase + padding - stride * d < kernel_size]
-    taps = [phase + padding - stride * d for d in deltas]
-    return taps, (max(0, -deltas[0]), max(0, deltas[-1]))
-
-
-def conv_transpose_subpixel(x: jax.Array, kernel: jax.Array, stride: int, padding: int,
-                            output_padding: int, combine_phases: bool | None = None) -> jax.Array:
-    """PyTorch ``ConvTranspose{2,3}d`` (no bias) as ``stride**d`` stride-1 convolutions.
-
-    Each output phase ``(a_1, ..., a_d)`` only sees a fixed subset of the kernel taps, so it is a
-    small stride-1 convolution of the input; the phases are interleaved (depth-to-space).
-    This avoids XLA CPU's slow zero-dilated transposed convolution and wastes no FLOPs.
-
-    Args:
-      x: ``[B, *S, C_in]``.
-      kernel: ``[*k, C_in, C_out]`` with ``kernel[k, i, o] = W_torch[i, o, k]``.
-      stride, padding, output_padding: as in PyTorch; the output size per axis must be
-        ``stride * S`` (true for k4/s2/p1 and k3/s2/p1/op1, the ones CT-MVSNet uses).
-      combine_phases: compute all phases with one convolution over the union of their taps
-        (``stride**d * C_out`` outputs, zero weights where a phase has no tap), then
-        depth-to-space. Faster for the U-Net's small 3D convs (k3/s2: 2x2x2 window); wasteful
-        for k4 (3-tap window for 2-tap phases). Default: on for 3D, off for 2D.
-    Returns:
-      ``[B, *(stride*S), C_out]``.
-    """
-    spatial_shape = x.shape[1:-1]
-    ndim = len(spatial_shape)
-    kernel_size = kernel.shape[0]
-    if combine_phases is None:
-        combine_phases = ndim == 3
-    for size in spatial_shape:
-        out = (size - 1) * stride - 2 * padding + kernel_size + output_padding
-        if out != stride * size:
-            raise ValueError(
-                f"conv_transpose_subpixel: output size {out} != stride*input {stride * size} "
-                f"(kernel {kernel_size}, stride {stride}, padding {padding}, "
-                f"output_padding {output_padding})")
-    per_axis = [_subpixel_taps(kernel_size, stride, padding, a) for a in range(stride)]
-    if combine_phases:
-        return _conv_transpose_combined(x, kernel, stride, padding, per_axis)
-    if ndim == 2:
-        return _conv_transpose_phases_2d(x, kernel, stride, padding)
-    return _conv_transpose_phases(x, kernel, stride, padding)
-
-
-def _conv_transpose_phases(x, kernel, stride, padding):
-    """One stride-1 convolution per output phase, interleaved (depth-to-space)."""
-    ndim = x.ndim - 2
-    kernel_size = kernel.shape[0]
-    per_axis = [_subpixel_taps(kernel_size, stride, padding, a) for a in range(stride)]
-    phases = []
-    for phase in itertools.product(range(stride), repeat=ndim):
-        taps = [per_axis[a][0] for a in phase]
-        pads = [per_axis[a][1] for a in phase]
-        phases.append(conv(x, kernel[np.ix_(*taps)], (1,) * ndim, pads))
-    return _depth_to_space(jnp.stack(phases, axis=-2), stride)
-
-
-def _conv_transpose_kernel_grad_2d(x, out_grad, kernel, stride, padding):
-    """``dW[k] = sum_m x[m]^T dy[s * m + k - p]``: the kernel gradient of a stride-``s``
-    convolution of the output gradient (padded by ``p`` low, ``k`` high) against ``x``, i.e.
-    :func:`conv2d_kernel_grad` with the operands' roles swapped, straight into one kernel-sized
-    array (autodiff of the phase convolutions would scatter per-phase gradients into zero-filled
-    kernel-sized buffers: 4 x 48 MB for the stage-2 DFGA deconvolution)."""
-    kernel_size = kernel.shape[0]
-    pads = ((padding, kernel_size), (padding, kernel_size))
-    swapped = conv2d_kernel_grad(out_grad, x, (kernel_size, kernel_size), (stride, stride), pads)
-    return swapped.transpose(0, 1, 3, 2)  # [k, k, C_out, C_in] -> [k, k, C_in, C_out]
-
-
-_conv_transpose_phases_2d = _with_scheduled_vjp(_conv_transpose_phases,
-                                                _conv_transpose_kernel_grad_2d)
-
-
-def _depth_to_space(phases: jax.Array, stride: int) -> jax.Array:
-    """``[B, *S, stride**d, C] -> [B, *(stride*S), C]`` interleaving phase ``(a_1..a_d)``."""
-    batch, *spatial_shape, _, channels = phases.shape
-    ndim = len(spatial_shape)
-    stacked = phases.reshape(batch, *spatial_shape, *([stride] * ndim), channels)
-    order = [0]
-    for axis in range(ndim):
-        order += [1 + axis, 1 + ndim + axis]
-    order.append(1 + 2 * ndim)
-    return stacked.transpose(order).reshape(batch, *[stride * s for s in spatial_shape], channels)
-
-
-def _conv_transpose_combined(x, kernel, stride, padding, per_axis):
-    """All sub-pixel phases as one convolution over the union of their input offsets."""
-    ndim = x.ndim - 2
-    kernel_size = kernel.shape[0]
-    in_channels, out_channels = kernel.shape[-2:]
-    low = max(pads[0] for _, pads in per_axis)
-    high = max(pads[1] for _, pads in per_axis)
-    window = low + high + 1  # input offsets -low .. high
-    # tap_index[a][j]: kernel index used by phase a at window position j (offset j - low), or -1
-    tap_index = [[a + padding - stride * (j - low) for j in range(window)] for a in range(stride)]
-    tap_index = [[k if 0 <= k < kernel_size else -1 for k in row] for row in tap_index]
-    blocks = []
-    for position in itertools.product(range(window), repeat=ndim):
-        phase_kernels = []
-        for phase in itertools.product(range(stride), repeat=ndim):
-            taps = [tap_index[a][j] for a, j in zip(phase, position)]
-            if min(taps) < 0:
-                phase_kernels.append(jnp.zeros((in_channels, out_channels), kernel.dtype))
-            else:
-                phase_kernels.append(kernel[tuple(taps)])
-        blocks.append(jnp.stack(phase_kernels, axis=1))  # [C_in, stride**d, C_out]
-    combined = jnp.stack(blocks).reshape((window,) * ndim + (in_channels, -1))
-    y = conv(x, combined, (1,) * ndim, [(low, high)] * ndim)  # [B, *S, stride**d * C_out]
-    return _depth_to_space(y.reshape(*y.shape[:-1], stride ** ndim, out_channels), stride)
 
 
 class BatchNorm(nn.Module):
@@ -465,19 +148,21 @@ class ConvBnReLU(nn.Module):
     bn_eps: float = 1e-5
     axis_name: str | None = None
     dtype: Dtype = jnp.float32
+    ops: OpForms | str | None = None  # op forms (ctmvs_jax.op_forms); None: "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool, groups: int = 1) -> jax.Array:
         pad = self.kernel_size // 2 if self.padding is None else self.padding
         x = Conv(self.features, (self.kernel_size,) * self.ndim, strides=self.stride,
-                 padding=[(pad, pad)] * self.ndim, use_bias=False, dtype=self.dtype, name="conv")(x)
+                 padding=[(pad, pad)] * self.ndim, use_bias=False, dtype=self.dtype, ops=self.ops, name="conv")(x)
         x = BatchNorm(self.bn_decay, self.bn_eps, self.axis_name, self.dtype, name="bn")(
             x, train, groups)
         return nn.relu(x) if self.relu else x
 
 
 class TransposedConv(nn.Module):
-    """PyTorch ``ConvTranspose{2,3}d`` without bias (computed in the sub-pixel form).
+    """PyTorch ``ConvTranspose{2,3}d`` without bias (sub-pixel phases or XLA's dilated form, by
+    ``ops``: :func:`conv_transpose`).
 
     Param ``kernel [*k, C_in, C_out]`` = ``W_torch.permute(2, 3, (4,) 0, 1)``.
     """
@@ -489,6 +174,7 @@ class TransposedConv(nn.Module):
     output_padding: int = 0
     ndim: int = 2
     dtype: Dtype = jnp.float32
+    ops: OpForms | str | None = None  # op forms (ctmvs_jax.op_forms); None: "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -498,8 +184,8 @@ class TransposedConv(nn.Module):
             "kernel", nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform",
                                                        in_axis=-1, out_axis=-2),
             (self.kernel_size,) * self.ndim + (in_channels, self.features), jnp.float32)
-        return conv_transpose_subpixel(x.astype(self.dtype), kernel.astype(self.dtype),
-                                       self.stride, self.padding, self.output_padding)
+        return conv_transpose(x.astype(self.dtype), kernel.astype(self.dtype), self.stride,
+                              self.padding, self.output_padding, resolve_ops(self.ops))
 
 
 class DeconvBnReLU(nn.Module):
@@ -519,12 +205,13 @@ class DeconvBnReLU(nn.Module):
     bn_eps: float = 1e-5
     axis_name: str | None = None
     dtype: Dtype = jnp.float32
+    ops: OpForms | str | None = None  # op forms (ctmvs_jax.op_forms); None: "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool, groups: int = 1) -> jax.Array:
         spatial = x.shape[1:-1]
         y = TransposedConv(self.features, self.kernel_size, self.stride, self.padding,
-                           self.output_padding, self.ndim, self.dtype, name="conv")(x)
+                           self.output_padding, self.ndim, self.dtype, self.ops, name="conv")(x)
         if self.ndim == 2 and self.stride == 2:
             y = y[:, : 2 * spatial[0], : 2 * spatial[1]]
         y = BatchNorm(self.bn_decay, self.bn_eps, self.axis_name, self.dtype, name="bn")(

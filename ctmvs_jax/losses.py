@@ -22,6 +22,7 @@ from typing import Mapping
 import jax
 import jax.numpy as jnp
 
+from ctmvs_jax.data.samples import STAGES
 from ctmvs_jax.geometry import MIN_PROJECTED_DEPTH, bilinear_sample, compose_projection
 
 CE_LOG_EPS = 1e-6
@@ -37,7 +38,6 @@ FULL_COVERAGE = 1.0 - 1e-4
 # Far outside every image: where a projection lands behind the camera.
 OUTSIDE = -1e4
 DEPTH_THRESHOLDS_MM = (2.0, 4.0, 8.0)
-STAGE_NAMES = ("stage1", "stage2", "stage3")
 
 
 def nearest_hypothesis_index(hypotheses: jax.Array, depth_gt: jax.Array) -> jax.Array:
@@ -198,13 +198,22 @@ def feature_metric_loss(depth_pred: jax.Array, depth_gt: jax.Array, mask: jax.Ar
                         feature_ori: jax.Array, feature_amt: jax.Array, src_depths: jax.Array,
                         src_masks: jax.Array, proj_matrices: jax.Array,
                         clamp: tuple[float, float] = PAPER_FM_CLAMP,
-                        eps: float = FM_EPS) -> jax.Array:
-    """The FM loss of one stage: the ``Upsilon``-weighted smooth-L1 of the depth error.
+                        eps: float = FM_EPS, form: str = "paper") -> jax.Array:
+    """The FM loss of one stage, in one of three forms (``form``):
 
-    ``mean_B( sum_p(m * Upsilon * smooth_l1(D - D_gt)) / (sum_p(m) + 1e-6) )`` with ``m`` the
-    reference mask AND at least one valid source view (:func:`feature_metric_weight`). ``D`` is
-    the winner-take-all depth, so the loss trains the network only through ``Upsilon`` (the
-    features before and after AMT), and not where the clamp is active.
+    - ``"paper"`` (Eq. 10 as written): ``mean_B( sum_p(m * Upsilon * |D - D_gt|) / (sum_p(m)
+      + 1e-6) )``: the weight outside the L2 norm of the (scalar) depth error;
+    - ``"hybrid"``: the same with the official smooth-L1 of the error instead of its norm
+      (what this project used before the forms were measured);
+    - ``"official"`` (``models/loss.py``): ``mean_{B, p} smooth_l1(Upsilon * D - Upsilon *
+      D_gt)``: the weight inside the smooth-L1 and the mean over *all* pixels (the official
+      code has no mask; pixels without a valid source view get ``Upsilon = 0`` here).
+      Use it with the official clamp ``(1.2, 3.5)``.
+
+    ``m`` is the reference mask AND at least one valid source view
+    (:func:`feature_metric_weight`). ``D`` is the winner-take-all depth, so the loss trains the
+    network only through ``Upsilon`` (the features before and after AMT), and not where the
+    clamp is active.
 
     Args:
       depth_pred, depth_gt, mask: ``[B, H, W]`` (mask > 0.5 valid).
@@ -215,8 +224,17 @@ def feature_metric_loss(depth_pred: jax.Array, depth_gt: jax.Array, mask: jax.Ar
     """
     weight, has_view = feature_metric_weight(depth_pred, feature_ori, feature_amt, src_depths,
                                              src_masks, proj_matrices, clamp, eps)
+    depth_pred = jax.lax.stop_gradient(depth_pred.astype(jnp.float32))
+    if form == "official":
+        return jnp.mean(smooth_l1(weight * depth_pred - weight * depth_gt))
     valid = ((mask > 0.5) & has_view).astype(jnp.float32)
-    error = smooth_l1(jax.lax.stop_gradient(depth_pred.astype(jnp.float32)) - depth_gt)
+    if form == "paper":
+        error = jnp.abs(depth_pred - depth_gt)
+    elif form == "hybrid":
+        error = smooth_l1(depth_pred - depth_gt)
+    else:
+        raise ValueError(f"feature_metric_loss: form must be 'paper', 'hybrid' or 'official', "
+                         f"got {form!r}")
     return jnp.mean(_masked_image_mean(weight * error, valid, CE_LOG_EPS))
 
 
@@ -236,6 +254,7 @@ class LossWeights:
     stage_weights: tuple[float, ...] = (1.0, 1.0, 1.0)
     fm_clamp: tuple[float, float] = PAPER_FM_CLAMP
     fm_eps: float = FM_EPS
+    fm_form: str = "paper"
 
 
 def cascade_loss(outputs: Mapping, batch: Mapping, weights: LossWeights = LossWeights(),
@@ -254,12 +273,12 @@ def cascade_loss(outputs: Mapping, batch: Mapping, weights: LossWeights = LossWe
       ``(total, terms)`` with ``terms[f"{stage}/ce"]``, ``[f"{stage}/fm"]`` (when used),
       ``[f"{stage}/loss"]`` and ``["total"]`` (scalars).
     """
-    if len(weights.stage_weights) != len(STAGE_NAMES):
-        raise ValueError(f"LossWeights.stage_weights: expected {len(STAGE_NAMES)} entries, got "
+    if len(weights.stage_weights) != len(STAGES):
+        raise ValueError(f"LossWeights.stage_weights: expected {len(STAGES)} entries, got "
                          f"{weights.stage_weights}")
     terms = {}
     total = jnp.zeros((), jnp.float32)
-    for stage, stage_weight in zip(STAGE_NAMES, weights.stage_weights):
+    for stage, stage_weight in zip(STAGES, weights.stage_weights):
         out = outputs[stage]
         gt, mask = batch["depth"][stage], batch["mask"][stage]
         ce = cross_entropy_loss(out["prob_volume"], gt, mask, out["depth_values"],
@@ -270,7 +289,7 @@ def cascade_loss(outputs: Mapping, batch: Mapping, weights: LossWeights = LossWe
             fm = feature_metric_loss(out["depth"], gt, mask, out["feature_ori"], out["feature_amt"],
                                      batch["src_depths"][stage], batch["src_masks"][stage],
                                      batch["proj_matrices"][stage], weights.fm_clamp,
-                                     weights.fm_eps)
+                                     weights.fm_eps, weights.fm_form)
             stage_loss = stage_loss + weights.fm_weight * fm
             terms[f"{stage}/fm"] = fm
         terms[f"{stage}/loss"] = stage_loss

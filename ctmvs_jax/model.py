@@ -12,11 +12,12 @@ import jax
 import jax.numpy as jnp
 
 from ctmvs_jax.attention import AMT
-from ctmvs_jax.config import CTMVSNetConfig
+from ctmvs_jax.config import FLOAT32_PARTS, CTMVSNetConfig
 from ctmvs_jax.cost_volume import DepthNet
 from ctmvs_jax.feature_net import FeatureNet
 from ctmvs_jax.geometry import (base_depth_interval, compose_projection, refined_depth_hypotheses,
                                 uniform_depth_hypotheses)
+from ctmvs_jax.op_forms import resolve_ops
 from ctmvs_jax.unet3d import CostRegNet
 
 SIZE_MULTIPLE = 32  # three stride-2 3D convs at 1/4 resolution
@@ -99,31 +100,37 @@ class CTMVSNet(nn.Module):
             if proj.shape != (batch, views, 2, 4, 4):
                 raise ValueError(f"proj_matrices stage{stage + 1}: expected shape "
                                  f"{(batch, views, 2, 4, 4)}, got {proj.shape}")
-        bn = dict(bn_decay=cfg.bn_momentum, bn_eps=cfg.bn_eps, axis_name=self.axis_name, dtype=dtype)
+        forms = resolve_ops(cfg.ops)  # "auto": by jax.default_backend() at trace time
+        bn = dict(bn_decay=cfg.bn_momentum, bn_eps=cfg.bn_eps, axis_name=self.axis_name, dtype=dtype,
+                  ops=forms)
 
+        # Parts kept in float32 under a lower-precision dtype (CTMVSNetConfig.keep_float32).
+        part = {name: jnp.float32 if name in cfg.keep_float32 else dtype for name in FLOAT32_PARTS}
         view_major = jnp.swapaxes(images, 0, 1)  # [N, B, H, W, 3]
         if train or self.is_initializing():
             # Views folded view-major into the batch; one BatchNorm group per view.
             pyramid = FeatureNet(cfg.feature_base_channels, remat_heads=cfg.remat_feature_heads,
-                                 name="feature", **bn)(
+                                 name="feature", **{**bn, "dtype": part["features"]})(
                 view_major.reshape(views * batch, height, width, 3), train, views)
             pyramid = [f.reshape(views, batch, *f.shape[1:]) for f in pyramid]
         else:
             # Inference: one view at a time, so memory does not grow with N.
             per_view = nn.scan(FeatureNet, variable_broadcast=["params", "batch_stats"],
                                split_rngs={"params": False}, methods=["view_step"])
-            _, pyramid = per_view(cfg.feature_base_channels, name="feature", **bn).view_step(
+            _, pyramid = per_view(cfg.feature_base_channels, name="feature",
+                                  **{**bn, "dtype": part["features"]}).view_step(
                 None, view_major)
         pyramid = [jnp.swapaxes(f, 0, 1) for f in pyramid]  # [B, N, h, w, C]
         self.sow("intermediates", "features_ori", tuple(pyramid))
         enhanced = AMT(cfg.amt_layers, cfg.amt_patch_sizes, cfg.attention_embed_dim,
-                       cfg.attention_heads, cfg.amt_ffn_ratio, cfg.layer_norm_eps, dtype,
-                       name="AMT")(pyramid)
+                       cfg.attention_heads, cfg.amt_ffn_ratio, cfg.layer_norm_eps,
+                       part["amt"], ops=forms, name="AMT")(pyramid)
         self.sow("intermediates", "features_amt", tuple(enhanced))
 
         depth_values = jnp.asarray(depth_values, jnp.float32)
         interval = base_depth_interval(depth_values)
-        depth_net = DepthNet(remat_view_costs=cfg.remat_view_costs, name="DepthNet", **bn)
+        depth_net = DepthNet(remat_view_costs=cfg.remat_view_costs, name="DepthNet",
+                             **{**bn, "dtype": part["cost_volume"]})
         outputs = {}
         prev_depth = prev_raw_cost = None
         for stage in range(cfg.num_stages):
@@ -144,7 +151,8 @@ class CTMVSNet(nn.Module):
             logits = CostRegNet(
                 cfg.cost_base_channels[stage], use_dfga_branch=stage > 0,
                 dead_channels=channels + 2 if stage == 0 else channels,
-                remat=cfg.remat_cost_regularizer, name=f"cost_regularization_{stage}", **bn)(
+                remat=cfg.remat_cost_regularizer, prob_dtype=part["prob_logits"],
+                name=f"cost_regularization_{stage}", **{**bn, "dtype": part["regularizer"]})(
                     cost, train)
             prob_volume = jnp.exp(jax.nn.log_softmax(logits.astype(jnp.float32), axis=1))
             depth, confidence = depth_from_probability(prob_volume, hypotheses)

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from ctmvs_jax.layers import Conv, ConvBnReLU, DeconvBnReLU
+from ctmvs_jax.op_forms import OpForms
 
 
 class CostRegNet(nn.Module):
@@ -35,12 +36,14 @@ class CostRegNet(nn.Module):
     axis_name: str | None = None
     dtype: Any = jnp.float32
     remat: bool = False
+    prob_dtype: Any = None  # compute dtype of the final ``prob`` conv (the logits); None: dtype
+    ops: OpForms | str | None = None  # op forms (ctmvs_jax.op_forms); None: "auto"
 
     @nn.compact
     def __call__(self, cost: jax.Array, train: bool = False) -> jax.Array:
         c = self.base_channels
         bn = dict(bn_decay=self.bn_decay, bn_eps=self.bn_eps, axis_name=self.axis_name,
-                  dtype=self.dtype)
+                  dtype=self.dtype, ops=self.ops)
         block = nn.remat(ConvBnReLU, static_argnums=(2,)) if self.remat else ConvBnReLU
         deconv = nn.remat(DeconvBnReLU, static_argnums=(2,)) if self.remat else DeconvBnReLU
         conv3d = lambda name, features, stride=1: block(features, 3, stride, 1, ndim=3, name=name, **bn)
@@ -56,6 +59,6 @@ class CostRegNet(nn.Module):
         x = conv4 + up3d("conv7", 4 * c)(x, train)
         x = conv2 + up3d("conv9", 2 * c)(x, train)
         x = conv0 + up3d("conv11", c)(x, train)
-        logits = Conv(1, (3, 3, 3), padding=[(1, 1)] * 3, use_bias=False, dtype=self.dtype,
-                      name="prob")(x)
+        logits = Conv(1, (3, 3, 3), padding=[(1, 1)] * 3, use_bias=False,
+                      dtype=self.prob_dtype or self.dtype, ops=self.ops, name="prob")(x)
         return logits[..., 0]

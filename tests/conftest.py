@@ -13,6 +13,14 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DIR = REPO_ROOT.parent / "shared"
 
 
+def small_model_config():
+    """The tests' small network: ``CTMVSNetConfig(ndepths=(16, 8, 8))`` (the full architecture
+    with short sweeps: quick to compile; parameter shapes as the default's apart from DFGA)."""
+    from ctmvs_jax.config import CTMVSNetConfig
+
+    return CTMVSNetConfig(ndepths=(16, 8, 8))
+
+
 def fixture_model_config(meta):
     """The ``CTMVSNetConfig`` of an official fixture from its ``.json``'s ``model_kwargs`` (the
     official constructor's names, typo included)."""
@@ -22,3 +30,91 @@ def fixture_model_config(meta):
     return CTMVSNetConfig(ndepths=tuple(kwargs["ndepths"]),
                           depth_interval_ratios=tuple(kwargs["depth_interals_ratio"]),
                           cost_base_channels=tuple(kwargs["cr_base_chs"]))
+
+
+# ------------------------------------------------------------------ shared helpers of the tests
+
+TWO_DEVICE_XLA_FLAGS = "--xla_force_host_platform_device_count=2"
+
+
+def load_script(name: str):
+    """Import a script at the repository root (``"eval.py"``, ``"train.py"``) as a module, to
+    call its functions (``main``, the parser) without a subprocess."""
+    import importlib.util
+
+    path = REPO_ROOT / name
+    spec = importlib.util.spec_from_file_location(f"ctmvs_script_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def require_file(path, what: str, variable: str) -> Path:
+    """``path`` if it is a file; else skip the test (an optional fixture, e.g. from the official
+    code), or fail it when ``CI`` is set (where the fixture must exist). The message names the
+    file and the environment ``variable`` that points elsewhere."""
+    import pytest
+
+    path = Path(path)
+    if not path.is_file():
+        message = f"{what} not found: {path} (set {variable})"
+        if os.environ.get("CI"):
+            pytest.fail(message)
+        pytest.skip(message)
+    return path
+
+
+def two_device_env() -> dict:
+    """The environment of a subprocess with two forced CPU devices (``XLA_FLAGS``, CPU only),
+    with the repository and ``tests/`` on ``PYTHONPATH``."""
+    paths = [str(REPO_ROOT), str(REPO_ROOT / "tests")] + [p for p in [os.environ.get("PYTHONPATH")] if p]
+    return dict(os.environ, XLA_FLAGS=TWO_DEVICE_XLA_FLAGS, JAX_PLATFORMS="cpu",
+                PYTHONPATH=os.pathsep.join(paths))
+
+
+def _two_device_command(script: str, args) -> list:
+    import sys
+
+    return [sys.executable, "-c", script, *map(str, args)]
+
+
+def run_on_two_devices(script: str, *args, timeout: float = 300):
+    """Run ``python -c script *args`` on two CPU devices (:func:`two_device_env`) from the
+    repository root; returns the ``subprocess.CompletedProcess`` (text stdout / stderr)."""
+    import subprocess
+
+    return subprocess.run(_two_device_command(script, args), cwd=REPO_ROOT, env=two_device_env(),
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def start_on_two_devices(script: str, *args):
+    """:func:`run_on_two_devices` in the background: a ``subprocess.Popen`` with stdout and
+    stderr together in ``stdout`` (text); the caller waits and kills it."""
+    import subprocess
+
+    return subprocess.Popen(_two_device_command(script, args), cwd=REPO_ROOT, env=two_device_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def tiny_train_batch(height, width, views, depth_range=(400.0, 900.0), num_depth=32, seed=0):
+    """A one-sample train batch (random images, a sideways camera rig, random GT depths inside
+    the range, full masks): the fields the train step reads with the CE loss."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    batch = {"images": rng.uniform(size=(1, views, 3, height, width)).astype(np.float32),
+             "proj_matrices": {}, "depth": {}, "mask": {}}
+    for stage, scale in ((1, 0.25), (2, 0.5), (3, 1.0)):
+        m = np.zeros((1, views, 2, 4, 4), np.float32)
+        for v in range(views):
+            m[:, v, 0] = np.eye(4)
+            m[:, v, 0, 0, 3] = -10.0 * v
+            m[:, v, 1, :3, :3] = [[width * scale, 0, width * scale / 2],
+                                  [0, width * scale, height * scale / 2], [0, 0, 1]]
+            m[:, v, 1, 3, 3] = 1
+        h, w = int(height * scale), int(width * scale)
+        batch["proj_matrices"][f"stage{stage}"] = m
+        batch["depth"][f"stage{stage}"] = rng.uniform(*depth_range, size=(1, h, w)).astype(np.float32)
+        batch["mask"][f"stage{stage}"] = np.ones((1, h, w), np.float32)
+    batch["depth_values"] = np.linspace(*depth_range, num_depth, dtype=np.float32)[None]
+    return batch

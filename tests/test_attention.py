@@ -49,3 +49,40 @@ def test_reference_view_gets_intra_attention_only():
     # a source view's output depends on the reference (inter-attention)
     ref_changed = features.at[:, 0].multiply(2.0)
     assert np.abs(np.asarray(module.apply(variables, ref_changed)[:, 1] - out[:, 1])).max() > 1e-3
+
+
+def test_stage3_cross_layer_reads_the_reference_after_layers_0():
+    """("self", "self", "cross") built by hand from the stage's own submodules: the source views'
+    cross layer attends to the reference's output of the *first* self layer (``layers_0``), not
+    of the last one (the official AMT's ``feat0`` after layer 0)."""
+    from ctmvs_jax.attention import EncoderLayer, PatchEmbed
+
+    kinds = ("self", "self", "cross")
+    embed, heads, patch = 16, 4, 2
+    module = AMTStage(kinds, embed_dim=embed, num_heads=heads, patch_size=patch)
+    rng = np.random.default_rng(3)
+    batch, views = 1, 3
+    features = jnp.asarray(rng.normal(size=(batch, views, 8, 12, 6)), jnp.float32)
+    params = module.init(jax.random.PRNGKey(4), features)["params"]
+    out = np.asarray(module.apply({"params": params}, features))
+
+    tokens, (h, w) = PatchEmbed(embed, patch).apply({"params": params["PatchEmbed"]},
+                                                    features.reshape(batch * views, 8, 12, 6))
+    tokens = tokens.reshape(batch, views, h * w, embed)
+
+    def layer(i, x, source):
+        return EncoderLayer(embed, heads).apply({"params": params[f"layers_{i}"]}, x, source)
+
+    ref = tokens[:, 0]
+    ref_0 = layer(0, ref, ref)
+    ref_1 = layer(1, ref_0, ref_0)
+    for v in range(1, views):
+        src = tokens[:, v]
+        src = layer(0, src, src)
+        src = layer(1, src, src)
+        expected = layer(2, src, ref_0)
+        wrong = layer(2, src, ref_1)  # what reading the reference after the last self layer gives
+        np.testing.assert_allclose(out[:, v].reshape(batch, h * w, embed), expected,
+                                   rtol=1e-5, atol=1e-5)
+        assert np.abs(np.asarray(expected - wrong)).max() > 1e-2  # the test can tell them apart
+    np.testing.assert_allclose(out[:, 0].reshape(batch, h * w, embed), ref_1, rtol=1e-5, atol=1e-5)

@@ -16,6 +16,8 @@ from ctmvs_jax.data import cameras as cam
 from ctmvs_jax.data import colmap, io, synthetic
 from ctmvs_jax.data.datasets import MVSEvalDataset, build_dataset
 
+import colmap_writers as writers
+
 H, W, V = 64, 96, 9
 NAMES = [f"frames/view_{v:03d}.{'png' if v % 2 == 0 else 'jpg'}" for v in range(V)]
 IDS = [100 - 3 * v for v in range(V)]  # ids in the opposite order of the names
@@ -38,7 +40,7 @@ def sparse(scene):
 
 
 def make_model(scene, points, vis, **kw):
-    return colmap.model_from_views(scene.intrinsics, scene.extrinsics, H, W, NAMES, points, vis,
+    return writers.model_from_views(scene.intrinsics, scene.extrinsics, H, W, NAMES, points, vis,
                                    np.full((len(points), 3), 200, np.uint8), image_ids=IDS, **kw)
 
 
@@ -51,8 +53,8 @@ def setup(scene, sparse, tmp_path_factory):
     for v, name in enumerate(NAMES):
         io.write_image(images / name, scene.images[v, 0], jpeg_quality=100)
     return {"base": base, "model": model, "images": images,
-            "txt": colmap.write_model(base / "sparse_txt", model, ".txt"),
-            "bin": colmap.write_model(base / "sparse_bin", model, ".bin")}
+            "txt": writers.write_model(base / "sparse_txt", model, ".txt"),
+            "bin": writers.write_model(base / "sparse_bin", model, ".bin")}
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +90,7 @@ def test_model_round_trip_is_exact(setup, fmt, tmp_path):
     assert back.points == model.points
     assert back.paths["cameras"] == (setup[fmt] / f"cameras.{fmt}").resolve()
     # Writing what was read gives the same bytes.
-    again = colmap.write_model(tmp_path / "again", back, f".{fmt}")
+    again = writers.write_model(tmp_path / "again", back, f".{fmt}")
     for name in ("cameras", "images", "points3D"):
         assert (again / f"{name}.{fmt}").read_bytes() == (setup[fmt] / f"{name}.{fmt}").read_bytes()
 
@@ -235,7 +237,7 @@ def test_sparse_view_falls_back_to_the_global_range(scene, sparse, setup, tmp_pa
     vis[4, :5] = True  # five points: fewer than min_points
     keep = vis.sum(0) >= 1
     model = make_model(scene, points[keep], vis[:, keep])
-    sparse_dir = colmap.write_model(tmp_path / "sparse", model, ".txt")
+    sparse_dir = writers.write_model(tmp_path / "sparse", model, ".txt")
     with caplog.at_level(logging.WARNING, logger="ctmvs_jax.data.colmap"):
         result = colmap.convert(sparse_dir, setup["images"], tmp_path / "out", min_points=20)
     assert result.fallback.tolist() == [v == 4 for v in range(V)] and result.num_points[4] == 5
@@ -264,6 +266,50 @@ def test_depth_ranges_options_and_clipping():
         colmap.depth_ranges(-depths, view, 2)
 
 
+def test_isolated_depth_tails_are_dropped_but_skewed_spreads_kept():
+    rng = np.random.default_rng(3)
+    core = rng.uniform(450, 900, 200)
+    strays = np.array([5000.0, 5200.0, 5800.0, 60.0])  # wrong matches: far and near strays
+    depths = np.concatenate([core, strays])
+    view = np.zeros(len(depths), np.int64)
+    lo, hi, _, _ = colmap.depth_ranges(depths, view, 1, (0, 100), margin=0.0)
+    assert lo == pytest.approx(core.min()) and hi == pytest.approx(core.max())
+    lo, hi, _, _ = colmap.depth_ranges(depths, view, 1, (0, 100), margin=0.0, outlier_tail=0)
+    assert lo == pytest.approx(60.0) and hi == pytest.approx(5800.0)
+    # A continuous skewed spread (a few near points in front, no gap) is kept whole.
+    skewed = np.concatenate([rng.uniform(600, 900, 190), np.linspace(300, 600, 10)])
+    lo, hi, _, _ = colmap.depth_ranges(skewed, np.zeros(200, np.int64), 1, (0, 100), margin=0.0)
+    assert lo == pytest.approx(300.0) and hi == pytest.approx(skewed.max())
+    # More strays than the tail fraction: kept (a wide range rather than a cut surface).
+    many = np.concatenate([core, np.full(40, 5000.0)])
+    _, hi, _, _ = colmap.depth_ranges(many, np.zeros(len(many), np.int64), 1, (0, 100), margin=0.0)
+    assert hi == pytest.approx(5000.0)
+
+
+def test_metric_scale_from_two_cameras(scene, setup, converted, tmp_path):
+    centers = cam.camera_centers(scene.extrinsics.astype(np.float64))
+    current = np.linalg.norm(centers[0] - centers[3])
+    result = colmap.convert(setup["bin"], setup["images"], tmp_path / "metric",
+                            scale_from_cameras=(NAMES[0], NAMES[3], 2.5 * current))
+    assert result.scale == pytest.approx(2.5, rel=1e-6)
+    cams = [io.read_cam(tmp_path / "metric" / "cams" / f"{v:08d}_cam.txt") for v in range(V)]
+    scaled = cam.camera_centers(np.stack([c.extrinsic for c in cams]).astype(np.float64))
+    assert np.linalg.norm(scaled[0] - scaled[3]) == pytest.approx(2.5 * current, rel=1e-5)
+    np.testing.assert_allclose(scaled, 2.5 * centers, rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(result.depth_min, 2.5 * converted["bin"].depth_min, rtol=1e-6)
+    np.testing.assert_allclose(result.depth_max, 2.5 * converted["bin"].depth_max, rtol=1e-6)
+    np.testing.assert_allclose(cams[1].intrinsic, scene.intrinsics[1], rtol=1e-6)  # K unchanged
+    settings = json.loads((tmp_path / "metric" / "colmap_views.json").read_text())["settings"]
+    assert settings["scale"] == pytest.approx(2.5, rel=1e-6)
+    with pytest.raises(ValueError, match="'nope.png' not registered"):
+        colmap.convert(setup["bin"], setup["images"], tmp_path / "bad",
+                       scale_from_cameras=("nope.png", NAMES[3], 1.0))
+    with pytest.raises(ValueError, match="positive distance"):
+        colmap.convert(setup["bin"], setup["images"], tmp_path / "bad",
+                       scale_from_cameras=(NAMES[0], NAMES[3], 0.0))
+    assert not (tmp_path / "bad").exists()
+
+
 # ---------------------------------------------------------------------------------------------- errors
 
 @pytest.mark.parametrize("fmt", [".txt", ".bin"])
@@ -272,7 +318,7 @@ def test_non_pinhole_camera_is_a_clear_error(setup, fmt, tmp_path):
     c = model.cameras[3]
     fx, fy, cx, cy = c.params
     model.cameras[3] = colmap.ColmapCamera(3, "OPENCV", W, H, [fx, fy, cx, cy, 0.1, 0, 0, 0])
-    sparse_dir = colmap.write_model(tmp_path / "sparse", model, fmt)
+    sparse_dir = writers.write_model(tmp_path / "sparse", model, fmt)
     with pytest.raises(colmap.UnsupportedCameraError) as info:
         colmap.convert(sparse_dir, setup["images"], tmp_path / "out")
     message = str(info.value)
@@ -361,10 +407,28 @@ def test_command_line(setup, tmp_path, capsys):
     settings = json.loads((out / "colmap_views.json").read_text())["settings"]
     assert settings["percentiles"] == [5.0, 95.0] and settings["margin"] == 0.2
     # Refuses a non-empty OUT with a message, replaces it with --overwrite.
-    assert colmap.main([str(setup["bin"]), str(setup["images"]), str(out)]) == 1
-    assert "--overwrite" in capsys.readouterr().err
+    assert colmap.main([str(setup["bin"]), str(setup["images"]), str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "--overwrite" in err and len(err.strip().splitlines()) == 1
     assert colmap.main([str(setup["txt"]), str(setup["images"]), str(out), "--overwrite"]) == 0
     with pytest.raises(SystemExit) as info:
         colmap.main(["--help"])
     assert info.value.code == 0
     assert "image_undistorter" in capsys.readouterr().out
+
+
+def test_command_line_named_spelling_and_usage_errors(setup, tmp_path, capsys):
+    out = tmp_path / "scene"
+    assert colmap.main(["--sparse", str(setup["txt"]), "--images", str(setup["images"]), "--out",
+                        str(out), "--scale-from-cameras", NAMES[0], NAMES[1], "10"]) == 0
+    assert "world scaled by" in capsys.readouterr().out.strip().splitlines()[-1]
+    settings = json.loads((out / "colmap_views.json").read_text())["settings"]
+    assert settings["scale_from_cameras"] == [NAMES[0], NAMES[1], 10.0]
+    for argv in ([str(setup["txt"]), str(setup["images"])],  # two positionals
+                 ["--images", str(setup["images"])],  # no --out
+                 [str(setup["txt"]), str(setup["images"]), str(out), "--out", str(out)],
+                 ["--images", "x", "--out", "y", "--scale-from-cameras", "a", "b", "far"]):
+        with pytest.raises(SystemExit) as info:
+            colmap.main(argv)
+        assert info.value.code == 2
+        assert "error:" in capsys.readouterr().err

@@ -26,6 +26,13 @@ intrinsic
 """
 
 
+def random_rotation(rng):
+    """A random proper rotation ``[3, 3]`` (QR of a Gaussian matrix, signs fixed)."""
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
+
+
 def official_read_cam(text):
     """The official loaders' positional parse (lines 1-4, 7-9, 11)."""
     lines = [line.rstrip() for line in text.splitlines()]
@@ -87,6 +94,11 @@ def test_pfm_accepts_hxwx1_and_rejects_other_shapes(tmp_path):
     (b"Pf\n2 x\n-1\n", 2, "expected '<width> <height>'"),
     (b"Pf\n2 2\nabc\n", 3, "expected a float scale"),
     (b"Pf\n2 2\n-1\n" + b"\0" * 12, 4, "expected 4 float32 values"),
+    (b"Pf\n0 2\n-1\n", 2, "expected a positive width and height"),
+    (b"Pf\n2 2\nnan\n" + b"\0" * 16, 3, "expected a finite non-zero scale"),
+    # a header claiming 35 PiB: refused from the file size, before anything is allocated
+    (b"PF\n99999999 99999999\n-1\n" + b"\0" * 12, 4,
+     r"expected 29999999400000003 float32 values \(99999999x99999999x3, as line 2 says\), found 3"),
 ])
 def test_pfm_malformed_names_file_and_line(tmp_path, content, line, message):
     path = tmp_path / "bad.pfm"
@@ -95,6 +107,17 @@ def test_pfm_malformed_names_file_and_line(tmp_path, content, line, message):
         io.read_pfm(path)
     assert f"{path}:{line}:" in str(err.value)
     assert err.value.line == line
+
+
+def test_pfm_shape_reads_only_the_header(tmp_path):
+    io.write_pfm(tmp_path / "a.pfm", np.zeros((3, 5), np.float32))
+    io.write_pfm(tmp_path / "c.pfm", np.zeros((2, 4, 3), np.float32))
+    assert io.pfm_shape(tmp_path / "a.pfm") == (3, 5)
+    assert io.pfm_shape(tmp_path / "c.pfm") == (2, 4, 3)
+    data = (tmp_path / "a.pfm").read_bytes()
+    (tmp_path / "cut.pfm").write_bytes(data[:-1])
+    with pytest.raises(MVSFormatError, match="cut.pfm:4: expected 15 float32 values"):
+        io.pfm_shape(tmp_path / "cut.pfm")
 
 
 def test_missing_file_names_the_full_path(tmp_path):
@@ -127,7 +150,8 @@ def test_read_cam_tolerates_crlf_and_missing_blank_lines(tmp_path):
 def test_cam_round_trip_with_2_3_4_depth_fields(tmp_path, fields):
     rng = np.random.default_rng(1)
     ext = np.eye(4, dtype=np.float32)
-    ext[:3] = rng.normal(size=(3, 4)).astype(np.float32) * 50
+    ext[:3, :3] = random_rotation(rng)
+    ext[:3, 3] = rng.normal(size=3) * 50
     intr = np.array([[2892.33, 0, 823.205], [0, 2883.18, 619.071], [0, 0, 1]], np.float32)
     cam = Camera(ext, intr, fields[0], fields[1], *(fields[2:3] or [None]), *(fields[3:4] or [None]))
     path = tmp_path / "cam.txt"
@@ -151,10 +175,12 @@ def test_read_cam_num_depth_written_as_float(tmp_path):
     assert cam.num_depth == 192 and isinstance(cam.num_depth, int) and cam.depth_max == 905.0
 
 
-def test_read_cam_accepts_the_zero_depth_line_of_official_outputs(tmp_path):
+def test_read_cam_accepts_the_zero_depth_line_of_official_outputs_only_without_a_sweep(tmp_path):
     path = tmp_path / "c.txt"
     path.write_text(DTU_CAM.replace("425.0 2.5", "0.0 0.0 0.0 0.0"))
-    assert io.read_cam(path).depth_fields == (0.0, 0.0, 0.0, 0.0)
+    assert io.read_cam(path, require_sweep=False).depth_fields == (0.0, 0.0, 0.0, 0.0)
+    with pytest.raises(MVSFormatError, match=r"c.txt:12: expected DEPTH_INTERVAL \(2nd field\) > 0"):
+        io.read_cam(path)  # an input cam must describe a sweep
 
 
 def test_write_cam_refuses_depth_max_without_num_depth(tmp_path):
@@ -183,6 +209,49 @@ def test_read_cam_malformed_names_file_line_and_expectation(tmp_path, edit, line
     assert str(err.value).startswith(f"{path}:{line}:")
 
 
+@pytest.mark.parametrize("edit, line, message", [
+    # the depth line (line 12)
+    (lambda t: t.replace("425.0 2.5", "425.0 -2.5"), 12, r"expected DEPTH_INTERVAL \(2nd field\) > 0, got -2.5"),
+    (lambda t: t.replace("425.0 2.5", "425.0 0"), 12, r"expected DEPTH_INTERVAL \(2nd field\) > 0, got 0"),
+    (lambda t: t.replace("425.0 2.5", "nan 2.5"), 12, "expected finite numbers in the depth line"),
+    (lambda t: t.replace("425.0 2.5", "425.0 inf"), 12, "expected finite numbers in the depth line"),
+    (lambda t: t.replace("425.0 2.5", "425.0 2.5 192 400"), 12,
+     r"expected DEPTH_MAX \(4th field\) > DEPTH_MIN \(1st field\), got 400 <= 425"),
+    (lambda t: t.replace("425.0 2.5", "425.0 2.5 0 900"), 12, r"expected DEPTH_NUM \(3rd field\) >= 1"),
+    # the extrinsic (lines 2-5)
+    (lambda t: t.replace("-191.02", "nan"), 2, "expected finite numbers in row 0 of the extrinsic"),
+    (lambda t: t.replace("0.999493", "nan"), 3, "expected finite numbers in row 1 of the extrinsic"),
+    (lambda t: t.replace("0.970263", "1.970263"), 2,
+     r"expected an orthonormal rotation R, max\|R\^T R - I\| <= 0.001, got .* lines 2-4"),
+    (lambda t: t.replace("0.969881", "0.959881"), 2, "expected an orthonormal rotation"),  # 1e-2 off
+    (lambda t: t.replace("-0.241605 -0.030951 0.969881", "0.241605 0.030951 -0.969881"), 2,
+     r"expected a rotation R with det \+1, got a reflection"),
+    # the intrinsic (lines 8-10)
+    (lambda t: t.replace("361.54125 0.0 82.900625", "0 0 0").replace("0.0 360.3975 66.383875", "0 0 0")
+     .replace("\n0.0 0.0 1.0 \n", "\n0 0 0 \n"), 8, r"expected a positive focal length fx = K\[0, 0\], got 0"),
+    (lambda t: t.replace("360.3975", "-360.3975"), 9, r"expected a positive focal length fy = K\[1, 1\]"),
+    (lambda t: t.replace("\n0.0 0.0 1.0 \n", "\n0.0 0.0 0.0 \n"), 8, "expected an invertible intrinsic K"),
+    (lambda t: t.replace("82.900625", "inf"), 8, "expected finite numbers in row 0 of the intrinsic"),
+])
+def test_read_cam_bad_values_name_file_line_and_expectation(tmp_path, edit, line, message):
+    path = tmp_path / "bad_cam.txt"
+    text = edit(DTU_CAM)
+    assert text != DTU_CAM
+    path.write_text(text)
+    with pytest.raises(MVSFormatError, match=message) as err:
+        io.read_cam(path)
+    assert str(err.value).startswith(f"{path}:{line}:")
+    assert err.value.line == line
+
+
+def test_read_cam_accepts_the_rounding_of_shipped_files(tmp_path):
+    """6 significant digits leave |R^T R - I| ~ 1e-6, well inside the 1e-3 tolerance."""
+    path = tmp_path / "c.txt"
+    path.write_text(DTU_CAM.replace("0.969881", "0.969981"))  # 1e-4 off: still a rotation
+    rot = io.read_cam(path).extrinsic[:3, :3].astype(np.float64)
+    assert 1e-5 < np.abs(rot.T @ rot - np.eye(3)).max() < io.ROTATION_TOLERANCE
+
+
 # ---------------------------------------------------------------------------------------------- pair
 
 def test_pair_round_trip_and_official_parse(tmp_path):
@@ -206,6 +275,7 @@ def test_pair_round_trip_and_official_parse(tmp_path):
     ("1\nzero\n1 1 3.0\n", 2, "expected the reference view id"),
     ("1\n0\n1 a 3.0\n", 3, "expected integer view ids"),
     ("1\n0\n1 1 3.0\n5\n", 4, "found more"),
+    ("2\n0\n1 1 3.0\n1\n2 0 3.0 1 2.0\n", 5, "expected the source views of view 1 to be other views"),
 ])
 def test_read_pair_malformed(tmp_path, text, line, message):
     path = tmp_path / "pair.txt"
@@ -256,6 +326,55 @@ def test_unreadable_image_names_the_file(tmp_path):
     with pytest.raises(MVSFormatError, match="expected a PNG/JPEG image") as err:
         io.read_image(path)
     assert str(path) in str(err.value)
+
+
+def _encoded_test_image(suffix):
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    ok, buf = cv2.imencode(suffix, img)
+    assert ok
+    return buf.tobytes()
+
+
+@pytest.mark.parametrize("suffix", [".jpg", ".png"])
+def test_truncated_image_is_an_error_naming_the_file(tmp_path, suffix):
+    data = _encoded_test_image(suffix)
+    (tmp_path / f"whole{suffix}").write_bytes(data)
+    assert io.read_image(tmp_path / f"whole{suffix}").shape == (48, 64, 3)
+    assert io.check_image(tmp_path / f"whole{suffix}") == (48, 64)
+    path = tmp_path / f"cut{suffix}"
+    path.write_bytes(data[: len(data) * 2 // 3])  # OpenCV decodes a cut JPEG partly grey
+    kind = "JPEG" if suffix == ".jpg" else "PNG"
+    for read in (io.read_image, io.check_image):
+        with pytest.raises(MVSFormatError, match=f"expected a complete {kind} image") as err:
+            read(path)
+        assert str(err.value).startswith(f"{path}: ")
+    cv2.imwrite(str(tmp_path / f"mask{suffix}"), np.full((4, 4), 255, np.uint8))
+    (tmp_path / f"mask_cut{suffix}").write_bytes((tmp_path / f"mask{suffix}").read_bytes()[:-10])
+    with pytest.raises(MVSFormatError, match=f"mask_cut{suffix}: expected a complete {kind} mask"):
+        io.read_mask(tmp_path / f"mask_cut{suffix}")
+
+
+def test_jpeg_padded_with_nul_bytes_is_complete(tmp_path):
+    (tmp_path / "pad.jpg").write_bytes(_encoded_test_image(".jpg") + b"\0" * 7)
+    assert io.read_image(tmp_path / "pad.jpg").shape == (48, 64, 3)
+
+
+def test_check_image_catches_corrupt_data_inside_the_stream(tmp_path):
+    """Bytes garbled mid-stream (end marker intact): OpenCV returns an image and only warns;
+    check_image's strict decode refuses it."""
+    data = bytearray(_encoded_test_image(".jpg"))
+    middle = len(data) // 2
+    data[middle:middle + 20] = bytes(0xFF if i % 2 else 0x00 for i in range(20))
+    path = tmp_path / "garbled.jpg"
+    path.write_bytes(bytes(data))
+    with pytest.raises(MVSFormatError, match="expected a PNG/JPEG image that decodes without error"
+                       ) as err:
+        io.check_image(path)
+    assert str(err.value).startswith(f"{path}: ")
+    (tmp_path / "empty.jpg").write_bytes(b"")
+    with pytest.raises(MVSFormatError, match="empty.jpg: expected a PNG/JPEG image"):
+        io.check_image(tmp_path / "empty.jpg")
 
 
 # ---------------------------------------------------------------------------------------------- lists

@@ -9,7 +9,7 @@ import shutil
 import numpy as np
 import pytest
 
-from ctmvs_jax.config import DataConfig, get_preset
+from ctmvs_jax.config import ConfigError, DataConfig
 from ctmvs_jax.data import cameras as cam
 from ctmvs_jax.data import io, layouts, synthetic
 from ctmvs_jax.data.datasets import (BlendedMVSDataset, DTUTrainDataset, MVSEvalDataset,
@@ -39,8 +39,10 @@ def data(scenes, tmp_path_factory):
 
 def dtu_config(data, **kw) -> DataConfig:
     root = data["dtu_train"]
-    base = dataclasses.replace(get_preset("synthetic").data, root=str(root), num_views=5,
-                               train_list=str(root / "train.txt"), val_list=str(root / "val.txt"))
+    # the written layouts' size (the synthetic preset streams smaller images and writes no files)
+    base = DataConfig(dataset="dtu", height=H, width=W, max_h=H, max_w=W, num_workers=2, prefetch=2,
+                      root=str(root), num_views=5, train_list=str(root / "train.txt"),
+                      val_list=str(root / "val.txt"))
     return dataclasses.replace(base, **kw)
 
 
@@ -197,7 +199,7 @@ def test_dtu_train_errors_on_a_broken_folder(data, tmp_path):
     assert str(err.value).startswith(f"{cam_file}:7: expected the 'intrinsic' header")
     with pytest.raises(MVSFormatError, match="expected a 96x160 image"):
         DTUTrainDataset(dataclasses.replace(cfg, height=96), "train")[8]
-    with pytest.raises(ValueError, match="multiples of 32"):
+    with pytest.raises(ValueError, match="multiples? of 32"):  # DataConfig or the loader
         DTUTrainDataset(dataclasses.replace(cfg, height=100), "train")
     (root / "Cameras" / "pair.txt").unlink()
     with pytest.raises(FileNotFoundError, match=str((root / "Cameras" / "pair.txt").resolve())):
@@ -299,11 +301,98 @@ def test_eval_prefers_images_post_and_errors(data, tmp_path):
         MVSEvalDataset(cfg, scans=["scan99"])
 
 
+@pytest.mark.parametrize("field, value, expected", [
+    ("interval_scale", -1.0, "a positive number"), ("interval_scale", 0.0, "a positive number"),
+    ("interval_scale", float("nan"), "a positive number"),
+    ("num_depth", 0, "at least 2 depth planes"), ("num_depth", -4, "at least 2 depth planes")])
+def test_bad_sweep_arguments_name_the_field(data, field, value, expected):
+    """Values handed to a loader directly (DataConfig checks its own fields)."""
+    for make in (lambda: MVSEvalDataset(eval_config(data), **{field: value}),
+                 lambda: DTUTrainDataset(dtu_config(data), "train", **{field: value})):
+        with pytest.raises(ConfigError, match=rf"data.{field}={value!r}: expected {expected}"):
+            make()
+    with pytest.raises(ConfigError, match=r"data.interval_scale\['scan12'\]=-2.0: expected a positive"):
+        MVSEvalDataset(eval_config(data), interval_scale={"scan11": 1.0, "scan12": -2.0})
+
+
+def test_validate_checks_every_input_before_any_sample_is_loaded(data, tmp_path):
+    root = tmp_path / "eval"
+    shutil.copytree(data["dtu_eval"], root)
+    cfg = eval_config(data, root=str(root))
+    assert MVSEvalDataset(cfg).validate() == 2 * V  # every view of both scans, once
+    # a truncated JPEG (OpenCV would decode it partly grey) of a view that is only a source
+    ds = MVSEvalDataset(cfg, scans=["scan12"])
+    image = root / "scan12" / "images" / f"{ds.metas[-1].view_ids[-1]:08d}.jpg"
+    good = image.read_bytes()
+    image.write_bytes(good[: len(good) // 2])
+    with pytest.raises(MVSFormatError, match="expected a complete JPEG image") as err:
+        MVSEvalDataset(cfg, scans=["scan12"]).validate()
+    assert str(err.value).startswith(f"{image}: ")
+    image.write_bytes(good)
+    # a cam with a negative interval (would give negative depths), and a cam with a NaN rotation
+    cam_file = root / "scan12" / "cams" / "00000002_cam.txt"
+    text = cam_file.read_text()
+    lines = text.splitlines()
+    lines[-1] = lines[-1].replace(lines[-1].split()[1], "-" + lines[-1].split()[1], 1)
+    cam_file.write_text("\n".join(lines) + "\n")
+    with pytest.raises(MVSFormatError, match=r"expected DEPTH_INTERVAL \(2nd field\) > 0") as err:
+        MVSEvalDataset(cfg, scans=["scan12"]).validate()
+    assert str(cam_file) in str(err.value)
+    cam_file.write_text(text.replace(text.splitlines()[1].split()[0], "nan", 1))
+    with pytest.raises(MVSFormatError, match=f"{cam_file}:2: expected finite numbers"):
+        MVSEvalDataset(cfg, scans=["scan12"]).validate()
+    cam_file.write_text(text)
+    assert MVSEvalDataset(cfg, scans=["scan12"]).validate() == V
+
+
+def test_validate_tnt_refuses_a_depth_max_below_the_min(data, tmp_path):
+    root = tmp_path / "tnt"
+    shutil.copytree(data["tnt"], root)
+    cfg = tnt_config(data, root=str(root))
+    assert TanksAndTemplesDataset(cfg).validate() == 2 * V
+    ds = TanksAndTemplesDataset(cfg)
+    scan, ref = ds.metas[0].scan, ds.metas[0].view_ids[0]
+    cam_file = root / "intermediate" / scan / "cams_1" / f"{ref:08d}_cam.txt"
+    camera = io.read_cam(cam_file)  # cams_1: "depth_min depth_max"
+    io.write_cam(cam_file, camera.replace(depth_interval=camera.depth_min / 2))
+    for run in (lambda d: d.validate(), lambda d: d[0]):
+        with pytest.raises(MVSFormatError, match="expected a depth sweep with a positive interval"
+                           ) as err:
+            run(TanksAndTemplesDataset(cfg))
+        assert str(err.value).startswith(f"{cam_file}: ")
+
+
+def test_validate_training_sets_check_their_ground_truth(data, tmp_path):
+    root = tmp_path / "dtu"
+    shutil.copytree(data["dtu_train"], root)
+    cfg = dtu_config(data, root=str(root), train_list=str(root / "train.txt"),
+                     val_list=str(root / "val.txt"), train_light_idx=3)
+    assert DTUTrainDataset(cfg, "train").validate() == V
+    scan = DTUTrainDataset(cfg, "train").scans[0]
+    pfm = root / "Depths_raw" / scan / "depth_map_0004.pfm"
+    pfm.write_bytes(b"Pf\n99999999 99999999\n-1\n" + b"\0" * 64)  # refused before allocating
+    with pytest.raises(MVSFormatError, match=f"{pfm}:4: expected 9999999800000001 float32 values"):
+        DTUTrainDataset(cfg, "train").validate()
+    pfm.unlink()
+    with pytest.raises(FileNotFoundError, match=str(pfm.resolve())):
+        DTUTrainDataset(cfg, "train").validate()
+
+    bld = tmp_path / "bld"
+    shutil.copytree(data["blendedmvs"], bld)
+    bcfg = bld_config(data, root=str(bld))
+    assert BlendedMVSDataset(bcfg, "train").validate() == V
+    meta = BlendedMVSDataset(bcfg, "train").metas[0]
+    depth = bld / meta.scan / "rendered_depth_maps" / f"{meta.view_ids[1]:08d}.pfm"
+    io.write_pfm(depth, np.ones((H // 2, W), np.float32))
+    with pytest.raises(MVSFormatError, match=f"{depth}: expected a {H}x{W} depth map"):
+        BlendedMVSDataset(bcfg, "train").validate()
+
+
 # ---------------------------------------------------------------------------------------------- T&T
 
 def tnt_config(data, cams="cams_1", **kw):
-    return dtu_config(data, dataset="tnt", root=str(data["tnt"]), tnt_cams=cams, num_views=10,
-                      interval_scale=1.0, test_list=str(data["tnt"] / "intermediate.txt"), **kw)
+    kw = {"root": str(data["tnt"]), "test_list": str(data["tnt"] / "intermediate.txt"), **kw}
+    return dtu_config(data, dataset="tnt", tnt_cams=cams, num_views=10, interval_scale=1.0, **kw)
 
 
 def test_tnt_per_view_ranges_and_shrinking(data, caplog):
@@ -330,7 +419,7 @@ def test_tnt_fix_res_and_bad_options(data):
     ds = TanksAndTemplesDataset(tnt_config(data, max_h=96, max_w=128))
     shapes = {ds[i]["images"].shape[2:] for i in range(0, len(ds), 3)}
     assert shapes == {(96, 96)}
-    with pytest.raises(ValueError, match="tnt_cams must be 'cams' or 'cams_1'"):
+    with pytest.raises(ValueError, match="tnt_cams.*'cams' or 'cams_1'"):
         TanksAndTemplesDataset(tnt_config(data, cams="cams_2"))
     assert isinstance(build_dataset(tnt_config(data), "test"), TanksAndTemplesDataset)
 
@@ -383,7 +472,7 @@ def test_build_dataset_dispatch(data):
     assert isinstance(build_dataset(eval_config(data), "test"), MVSEvalDataset)
     assert isinstance(build_dataset(eval_config(data, dataset="general"), "test"), MVSEvalDataset)
     assert isinstance(build_dataset(bld_config(data), "train"), BlendedMVSDataset)
-    with pytest.raises(ValueError, match="unknown dataset 'kitti'"):
+    with pytest.raises(ValueError, match="dataset.*'kitti'"):
         build_dataset(dtu_config(data, dataset="kitti"), "train")
     with pytest.raises(ValueError, match="split must be"):
         build_dataset(dtu_config(data), "training")

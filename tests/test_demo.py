@@ -12,9 +12,11 @@ import numpy as np
 import pytest
 
 from conftest import REPO_ROOT
-from ctmvs_jax import demo, inference
+from ctmvs_jax import demo, weights
 from ctmvs_jax.config import get_preset
 from ctmvs_jax.data import io as mvs_io
+from ctmvs_jax.evaluation import ply_name_for
+from ctmvs_jax.ply import read_ply
 
 README = (REPO_ROOT / "README.md").read_text()
 MAX_CHECKPOINT_BYTES = 64 * 2 ** 20
@@ -39,7 +41,7 @@ def test_readme_gives_the_demo_and_the_ci_test_command():
 def test_the_shipped_checkpoint_fits_the_package_limit_and_the_model():
     path = demo.demo_checkpoint()
     assert path.stat().st_size <= MAX_CHECKPOINT_BYTES
-    variables = inference.load_variables(path, get_preset("synthetic").model)
+    variables = weights.load_variables(path, get_preset("synthetic").model)
     for leaf in __import__("jax").tree.leaves(variables):
         assert np.all(np.isfinite(leaf))
 
@@ -71,7 +73,7 @@ def test_demo_writes_depth_confidence_error_pictures_cloud_and_tables(demo_run):
     assert depth.shape == (demo.DEMO_HEIGHT, demo.DEMO_WIDTH) and np.isfinite(depth).all()
     for folder in ("depth_est", "confidence", "depth_error"):
         assert len(list((out / scan / folder).glob("*.png"))) == demo.DEMO_VIEWS, folder
-    cloud = inference.read_cloud(out / inference.ply_name_for(scan, "dtu"))
+    cloud = read_ply(out / ply_name_for(scan, "dtu"))[0]
     assert len(cloud) > 500
     for name in ("metrics.json", "metrics.md", "depth_metrics.md", "eval_summary.json",
                  "demo_comparison.md", "demo_comparison.json"):

@@ -2,7 +2,6 @@
 depth / confidence PFMs, previews, fused PLY, metrics JSON + Markdown), fusion of GT depth
 through the written layout, and the CLI's errors and defaults."""
 
-import importlib.util
 import json
 import os
 import shutil
@@ -12,25 +11,20 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT
-from ctmvs_jax import demo, inference
-from ctmvs_jax.config import CTMVSNetConfig
+from conftest import REPO_ROOT, load_script, small_model_config
+from ctmvs_jax import demo, weights
 from ctmvs_jax.data.cameras import project
 from ctmvs_jax.data import io as mvs_io
+from ctmvs_jax.evaluation import evaluate_dtu_scan, fuse_scene
 from ctmvs_jax.fusion import FusionConfig
+from ctmvs_jax.ply import read_ply
+from ctmvs_jax.scene_outputs import write_pfm_atomic
 
 HEIGHT, WIDTH, VIEWS = 64, 96, 6
-SMALL = CTMVSNetConfig(ndepths=(16, 8, 8))
+SMALL = small_model_config()
 
 
-def _load_cli():
-    spec = importlib.util.spec_from_file_location("ctmvs_eval_cli", REPO_ROOT / "eval.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-cli = _load_cli()
+cli = load_script("eval.py")
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +38,7 @@ def run(data_root, tmp_path_factory):
     """One eval.py run: random weights saved as an official-name .npz (the loading path)."""
     work = tmp_path_factory.mktemp("eval")
     checkpoint = work / "random_small.npz"
-    inference.save_variables_npz(checkpoint, inference.random_variables(SMALL, seed=0))
+    weights.save_variables_npz(checkpoint, weights.random_variables(SMALL, seed=0))
     out = work / "out"
     command = [sys.executable, "eval.py", "--preset", "synthetic", "--data", str(data_root),
                "--checkpoint", str(checkpoint), "--out", str(out), "--stage-previews",
@@ -84,7 +78,7 @@ def test_depth_and_confidence_in_the_official_layout(run, data_root):
 
 def test_fused_cloud_metrics_and_summaries(run):
     out, done = run
-    points = inference.read_cloud(out / "mvsnet001_l3.ply")
+    points = read_ply(out / "mvsnet001_l3.ply")[0]
     assert len(points) > 100
     summary = json.loads((out / "scan1" / "fusion_summary.json").read_text())
     assert summary["total_points"] == len(points)
@@ -111,10 +105,10 @@ def test_fusing_gt_depth_through_the_written_layout_is_accurate(run, data_root, 
     gts = []
     for view in range(VIEWS):
         gts.append(mvs_io.read_pfm(data_root / "scan1" / "depth_gt" / f"{view:08d}.pfm")[0])
-        inference.write_pfm_atomic(scan / "depth_est" / f"{view:08d}.pfm", gts[-1])
-        inference.write_pfm_atomic(scan / "confidence" / f"{view:08d}.pfm", np.ones_like(gts[-1]))
+        write_pfm_atomic(scan / "depth_est" / f"{view:08d}.pfm", gts[-1])
+        write_pfm_atomic(scan / "confidence" / f"{view:08d}.pfm", np.ones_like(gts[-1]))
     config = FusionConfig(method="normal", conf_threshold=0.5, thres_view=2)
-    result = inference.fuse_scene(scan, data_root / "scan1" / "pair.txt", config,
+    result = fuse_scene(scan, data_root / "scan1" / "pair.txt", config,
                                   tmp_path / "mvsnet001_l3.ply")
     assert result.summary["total_points"] > 2000
     errors = []
@@ -128,8 +122,58 @@ def test_fusing_gt_depth_through_the_written_layout_is_accurate(run, data_root, 
     assert np.median(errors) < 0.01 and np.mean(errors < 1.0) > 0.95
     # against the GT cloud: as good as lifting the GT depth maps directly (the cloud is sparse
     # at this size, ~3 mm per pixel, which bounds the accuracy at ~1.5 mm)
-    metrics = inference.evaluate_dtu_scan(tmp_path / "mvsnet001_l3.ply", 1, data_root)
+    metrics = evaluate_dtu_scan(tmp_path / "mvsnet001_l3.ply", 1, data_root)
     assert metrics["accuracy"] < 2.0 and metrics["completeness"] < 5.0
+
+
+def _cli_args(data_root, out, checkpoint=None, *extra):
+    args = ["--preset", "synthetic", "--data", str(data_root), "--out", str(out), "--no-progress",
+            "model.ndepths=(16,8,8)", "data.num_views=3", *extra]
+    return args + (["--checkpoint", str(checkpoint)] if checkpoint else [])
+
+
+def test_the_run_records_its_provenance_per_scan(run):
+    out, _ = run
+    checkpoint = out.parent / "random_small.npz"
+    manifest = json.loads((out / "scan1" / "manifest.json").read_text())
+    assert manifest["weights"]["checkpoint"] == str(checkpoint.resolve())
+    assert manifest["weights"]["sha256"] == weights.file_sha256(checkpoint)
+    assert manifest["weights"]["random_weights"] is False and manifest["complete"] is True
+    assert sorted(map(int, manifest["views"])) == list(range(VIEWS))
+    assert manifest["resolution"] == [HEIGHT, WIDTH]
+
+
+def test_a_second_run_into_a_used_out_is_refused(run, data_root, capsys):
+    out, _ = run
+    before = {p: p.read_bytes() for p in (out / "scan1" / "depth_est").glob("*.pfm")}
+    assert cli.main(_cli_args(data_root, out, None, "--no-fusion")) == 2  # random weights now
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "already holds depth maps of scan1" in err[-1] and "--overwrite" in err[-1]
+    assert not any(line.startswith("Traceback") for line in err)
+    assert {p: p.read_bytes() for p in before} == before
+    assert json.loads((out / "eval_summary.json").read_text())["random_weights"] is False
+
+
+def test_skip_inference_keeps_the_provenance_and_refuses_mixed_sets(run, data_root, tmp_path,
+                                                                    capsys):
+    out, _ = run
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    args = _cli_args(data_root, copy, None, "--skip-inference", "--no-fusion", "--no-metrics")
+    assert cli.main(args) == 0
+    summary = json.loads((copy / "eval_summary.json").read_text())
+    assert summary["checkpoint"] == str((out.parent / "random_small.npz").resolve())
+    assert summary["random_weights"] is False and summary["reused_depth_maps"] is True
+    assert "RANDOM" not in capsys.readouterr().err
+    # half of a second run beside the first one's views, one view missing
+    write_pfm_atomic(copy / "scan1" / "depth_est" / "00000001.pfm",
+                     np.full((HEIGHT, WIDTH), 500.0, np.float32))
+    (copy / "scan1" / "depth_est" / "00000004.pfm").unlink()
+    assert cli.main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "missing views 4" in err[0] and "views 1 differ" in err[0]
+    assert cli.main(args[:-3] + ["--no-fusion", "--overwrite", "--skip-inference"]) == 2
+    assert "pass one of the two" in capsys.readouterr().err
 
 
 def test_cli_errors_name_the_missing_path(data_root, tmp_path, capsys):
@@ -145,15 +189,72 @@ def test_cli_errors_name_the_missing_path(data_root, tmp_path, capsys):
     assert "FusionConfig" in capsys.readouterr().err
 
 
+def test_an_unusable_out_is_a_one_line_error(data_root, tmp_path, capsys, monkeypatch):
+    a_file = tmp_path / "out.txt"
+    a_file.write_text("not a folder")
+    args = ["--preset", "synthetic", "--data", str(data_root), "--no-fusion"]
+    assert cli.main(args + ["--out", str(a_file)]) == 2
+    assert "exists and is not a folder" in capsys.readouterr().err
+    assert a_file.read_text() == "not a folder"
+    monkeypatch.setattr(os, "access", lambda path, mode: False)  # root ignores chmod: simulate
+    assert cli.main(args + ["--out", str(tmp_path / "new" / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "is not writable" in err and "Traceback" not in err
+
+
+def test_a_truncated_image_is_refused_before_anything_runs(data_root, tmp_path, capsys, run):
+    """Every input of a scan is checked before inference: a truncated JPEG names its file, and
+    no output folder is written."""
+    broken = tmp_path / "data"
+    shutil.copytree(data_root, broken)
+    image = sorted((broken / "scan1" / "images").glob("*.jpg"))[-1]
+    image.write_bytes(image.read_bytes()[: image.stat().st_size // 2])
+    out = tmp_path / "out"
+    checkpoint = run[0].parent / "random_small.npz"
+    assert cli.main(["--preset", "synthetic", "--data", str(broken), "--checkpoint",
+                     str(checkpoint), "--out", str(out), "--no-progress",
+                     "--set", "model.ndepths=(16,8,8)", "data.num_views=3"]) == 2
+    err = capsys.readouterr().err
+    assert image.name in err and "Traceback" not in err
+    assert not (out / "scan1").exists()
+
+
+def test_tnt_preset_end_to_end(tmp_path, run):
+    """``--preset tnt`` on a generated T&T-layout scene with its GT cloud: the official cams_1
+    sweep, dynamic fusion, and the F-score at ``--tnt-tau`` in metrics.json."""
+    from ctmvs_jax.data import layouts, synthetic
+
+    scene = synthetic.generate_scene(3, height=HEIGHT, width=WIDTH, num_views=VIEWS)
+    root = layouts.write_tanks_layout(tmp_path / "tnt", [scene], names=["Family"])
+    out = tmp_path / "out"
+    checkpoint = run[0].parent / "random_small.npz"
+    assert cli.main(["--preset", "tnt", "--data", str(root), "--checkpoint", str(checkpoint),
+                     "--out", str(out), "--no-progress", "--tnt-tau", "5",
+                     "--set", "model.ndepths=(16,8,8)", "data.num_views=3",
+                     f"data.max_h={HEIGHT}", f"data.max_w={WIDTH}"]) == 0
+    summary = json.loads((out / "eval_summary.json").read_text())
+    assert summary["data"]["tnt_cams"] == "cams_1" and summary["fusion"]["method"] == "dynamic"
+    assert (out / "Family.ply").is_file()
+    metrics = json.loads((out / "metrics.json").read_text())
+    text = json.dumps(metrics)
+    assert "Family" in text and "fscore" in text.lower()
+
+
 def test_fusion_defaults_and_overrides():
-    dtu = cli.fusion_config_for("dtu", "dtu", None, [])
+    def config(*argv):
+        return cli.build_config(cli.build_parser().parse_intermixed_args(list(argv)))
+
+    dtu = config("--preset", "dtu").fusion
     assert (dtu.method, dtu.conf_threshold, dtu.num_consistent) == ("gipuma", 0.01, 3)
-    tnt = cli.fusion_config_for("tnt", "tnt", None, [])
+    tnt = config("--preset", "tnt").fusion
     assert (tnt.method, tnt.conf_threshold, tnt.thres_view) == ("dynamic", 0.18, 5)
-    normal = cli.fusion_config_for("synthetic", "dtu", None, ["fusion.thres_view=2"])
+    normal = config("--preset", "synthetic", "--set", "fusion.thres_view=2").fusion
     assert (normal.method, normal.thres_view, normal.conf_threshold) == ("normal", 2, 0.03)
-    args = cli.build_parser().parse_intermixed_args(
-        ["--scans", "scan1", "model.ndepths=(16,8,8)", "--preset", "dtu", "fusion.thres_view=3"])
-    cli._reclaim_overrides(args)
-    assert args.scans == ["scan1"]
-    assert sorted(args.overrides) == ["fusion.thres_view=3", "model.ndepths=(16,8,8)"]
+    # --fusion takes the method's official thresholds; the older positional spelling still works
+    old = config("fusion.thres_view=3", "--preset", "dtu", "--fusion", "normal", "--seed", "4")
+    assert (old.fusion.method, old.fusion.thres_view, old.eval.random_seed) == ("normal", 3, 4)
+    both = config("--scans", "scan1", "--set", "model.ndepths=(16,8,8)", "data.num_views=3")
+    assert both.model.ndepths == (16, 8, 8) and both.data.num_views == 3
+    # an override after --scans is not silently taken for a scan, nor silently moved
+    with pytest.raises(ValueError, match=r"write overrides as --set model\.ndepths=\(16,8,8\)"):
+        config("--scans", "scan1", "model.ndepths=(16,8,8)")

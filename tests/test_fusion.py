@@ -16,8 +16,10 @@ import numpy as np
 import pytest
 
 from ctmvs_jax import fusion
+from ctmvs_jax.data import io as mvs_io
 from ctmvs_jax.fusion import FusionConfig, fuse
-from ctmvs_jax.metrics import dtu_evaluate
+from ctmvs_jax.metrics import dtu_evaluate, dtu_ply_name
+from ctmvs_jax.ply import read_ply, write_ply
 
 HEIGHT, WIDTH, NUM_VIEWS = 64, 80, 7
 SCENE_SCALE = 400.0  # mm, the extent of the visible scene
@@ -256,24 +258,24 @@ def np_fuse_gipuma(data: dict, cfg: FusionConfig):
 # --------------------------------------------------------------------------------------------
 
 
-def test_bilinear_sample_matches_numpy_and_cv2_remap():
+def test_sample_image_matches_numpy_and_cv2_remap():
     rng = np.random.default_rng(1)
     image = cv2.GaussianBlur(rng.uniform(0, 1, (23, 31)).astype(np.float32), (5, 5), 1.5)
     x = rng.uniform(-2.5, 33.5, (40, 50)).astype(np.float32)
     y = rng.uniform(-2.5, 25.5, (40, 50)).astype(np.float32)
     for border in (False, True):
-        ours = np.asarray(fusion.bilinear_sample(jnp.asarray(image), jnp.asarray(x), jnp.asarray(y),
-                                                 padding="border" if border else "zeros"))
+        ours = np.asarray(fusion.sample_image(jnp.asarray(image), jnp.asarray(x), jnp.asarray(y),
+                                              padding="border" if border else "zeros"))
         np.testing.assert_allclose(ours, np_bilinear(image, x, y, border), atol=2e-6)
     # cv2.remap (what the official fusion calls) quantises weights to 1/32 pixel
     ref = cv2.remap(image, x, y, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                     borderValue=0)
-    ours = np.asarray(fusion.bilinear_sample(jnp.asarray(image), jnp.asarray(x), jnp.asarray(y)))
+    ours = np.asarray(fusion.sample_image(jnp.asarray(image), jnp.asarray(x), jnp.asarray(y)))
     assert np.abs(ours - ref).max() < 0.02
     # colour images and non-finite coordinates (sample as outside -> 0)
     rgb = np.stack([image, 2 * image, 3 * image], -1)
-    out = np.asarray(fusion.bilinear_sample(jnp.asarray(rgb), jnp.asarray([np.nan, 3.25]),
-                                            jnp.asarray([1.0, np.inf])))
+    out = np.asarray(fusion.sample_image(jnp.asarray(rgb), jnp.asarray([np.nan, 3.25]),
+                                         jnp.asarray([1.0, np.inf])))
     assert out.shape == (2, 3) and np.all(out == 0)
 
 
@@ -389,7 +391,7 @@ def test_gipuma_fusion_matches_numpy_reference(noisy_scene):
     ours_c = np.zeros_like(ours)
     theirs_c = np.zeros_like(ours)
     ours_c[result.view_masks] = result.colors
-    theirs_c[ref_masks] = fusion._colors_to_uint8(ref_colors)
+    theirs_c[ref_masks] = fusion.colors_to_uint8(ref_colors)
     assert np.abs(ours_c[both] - theirs_c[both]).max() <= 1.0
     # the used-pixel marks remove duplicates: later views emit fewer points
     per_view = result.summary["points_per_view"]
@@ -402,15 +404,23 @@ def test_gipuma_fusion_matches_numpy_reference(noisy_scene):
 
 
 def test_presets_carry_official_values():
-    assert FusionConfig.dtu() == FusionConfig()
-    assert (FusionConfig.dtu().conf_threshold, FusionConfig.dtu().thres_view) == (0.03, 5)
-    tnt = FusionConfig.tnt()
+    from ctmvs_jax.config import default_fusion, fusion_preset, get_preset
+
+    assert fusion_preset("normal", "dtu") == FusionConfig()
+    assert (FusionConfig().conf_threshold, FusionConfig().thres_view) == (0.03, 5)
+    tnt = fusion_preset("dynamic", "tnt")
     assert (tnt.method, tnt.conf_threshold, tnt.thres_view) == ("dynamic", 0.18, 5)
     assert tnt.dynamic_levels == tuple(range(2, 11))
     assert (tnt.dynamic_pix_step, tnt.dynamic_rel_step) == (0.25, 1 / 1300)
-    g = FusionConfig.dtu("gipuma")
+    dtu_dynamic = fusion_preset("dynamic", "dtu")
+    assert (dtu_dynamic.conf_threshold, dtu_dynamic.thres_view) == (0.3, 3)
+    g = fusion_preset("gipuma", "dtu")
     assert (g.conf_threshold, g.disp_threshold, g.num_consistent) == (0.01, 0.25, 3)
-    assert FusionConfig.for_method("dynamic") == tnt
+    assert fusion_preset("gipuma", "tnt") == g  # no official T&T setting: DTU's
+    assert default_fusion("dynamic") == tnt
+    # the method per preset: the official scripts' (test_dtu.sh gipuma, test_tnt.sh dynamic)
+    assert get_preset("dtu").fusion == g and get_preset("tnt").fusion == tnt
+    assert get_preset("synthetic").fusion == FusionConfig()
     with pytest.raises(ValueError, match="method"):
         FusionConfig(method="fusibile")
 
@@ -428,7 +438,7 @@ def test_fuse_rejects_bad_inputs(scene):
     with pytest.raises(ValueError, match="twice"):
         fuse(*args, [(0, [1, 2]), (0, [2, 3])])
     with pytest.raises(ValueError, match="config.method"):
-        fuse(*args, scene["pairs"], method="normal", config=FusionConfig.tnt())
+        fuse(*args, scene["pairs"], method="normal", config=FusionConfig(method="dynamic"))
     with pytest.raises(ValueError, match="unknown method"):
         fuse(*args, scene["pairs"], method="median")
 
@@ -438,11 +448,11 @@ def test_write_ply_roundtrip_and_atomic(tmp_path, monkeypatch):
     points = rng.normal(size=(500, 3)).astype(np.float32)
     points[10] = points[11]  # duplicates must survive (no vertex merging)
     colors = rng.integers(0, 256, (500, 3)).astype(np.uint8)
-    path = tmp_path / fusion.dtu_ply_name(1)
+    path = tmp_path / dtu_ply_name(1)
     assert path.name == "mvsnet001_l3.ply"
-    fusion.write_ply(path, points, colors)
+    write_ply(path, points, colors)
     assert path.read_bytes().startswith(b"ply\nformat binary_little_endian")
-    back_points, back_colors = fusion.read_ply(path)
+    back_points, back_colors = read_ply(path)
     np.testing.assert_array_equal(back_points.astype(np.float32), points)
     np.testing.assert_array_equal(back_colors, colors)
     # a crash during the write leaves the previous file intact and no temp file behind
@@ -451,22 +461,26 @@ def test_write_ply_roundtrip_and_atomic(tmp_path, monkeypatch):
     def boom(src, dst):
         raise OSError("disk full")
 
-    monkeypatch.setattr(fusion.os, "replace", boom)
+    monkeypatch.setattr(os, "replace", boom)
     with pytest.raises(OSError, match="disk full"):
-        fusion.write_ply(path, points[:10], colors[:10])
+        write_ply(path, points[:10], colors[:10])
     assert path.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]
     with pytest.raises(ValueError, match="uint8"):
-        fusion.write_ply(tmp_path / "x.ply", points, colors.astype(np.float32))
+        write_ply(tmp_path / "x.ply", points, colors.astype(np.float32))
 
 
 def test_save_fusion_writes_cloud_masks_and_summary(tmp_path, scene):
     result = run_fuse(scene, "normal")
-    ply = fusion.save_fusion(tmp_path, result, fusion.dtu_ply_name(9))
+    ply = fusion.save_fusion(tmp_path, result, dtu_ply_name(9))
     assert os.path.basename(ply) == "mvsnet009_l3.ply"
-    assert len(fusion.read_ply(ply)[0]) == len(result.points)
+    assert len(read_ply(ply)[0]) == len(result.points)
     final = cv2.imread(str(tmp_path / "mask" / "00000002_final.png"), cv2.IMREAD_GRAYSCALE)
     np.testing.assert_array_equal(final > 127, result.view_masks[2])
+    # three masks per view, written through atomic temp files (none left behind)
+    views = sorted(int(v) for v in result.summary["views"])
+    assert sorted(p.name for p in (tmp_path / "mask").iterdir()) == sorted(
+        f"{v:08d}_{kind}.png" for v in views for kind in ("photo", "geo", "final"))
     summary = json.loads((tmp_path / "fusion_summary.json").read_text())
     assert summary["method"] == "normal" and summary["total_points"] == len(result.points)
     assert summary["config"]["conf_threshold"] == 0.03
@@ -475,9 +489,40 @@ def test_save_fusion_writes_cloud_masks_and_summary(tmp_path, scene):
     assert sum(summary["points_per_view"].values()) == len(result.points)
 
 
-def test_read_pair_file(tmp_path):
+def test_pair_file_is_read_by_the_one_pair_reader(tmp_path):
+    """Fusion takes its pairs from ``data.io.read_pair`` (scores dropped, views without sources
+    skipped by the caller)."""
     (tmp_path / "pair.txt").write_text("3\n0\n2 1 100.5 2 50.0\n1\n0\n2\n1 0 10.0\n")
-    assert fusion.read_pair_file(tmp_path / "pair.txt") == [(0, [1, 2]), (2, [0])]
+    entries = mvs_io.read_pair(tmp_path / "pair.txt")
+    assert entries == [(0, [1, 2], [100.5, 50.0]), (1, [], []), (2, [0], [10.0])]
+    assert [(r, s) for r, s, _ in entries if s] == [(0, [1, 2]), (2, [0])]
     (tmp_path / "bad.txt").write_text("2\n0\n3 1 1.0\n")
-    with pytest.raises(ValueError, match="malformed"):
-        fusion.read_pair_file(tmp_path / "bad.txt")
+    with pytest.raises(mvs_io.MVSFormatError, match="bad.txt"):
+        mvs_io.read_pair(tmp_path / "bad.txt")
+
+
+def test_default_config_rejects_a_point_two_pixels_off():
+    """``FusionConfig()`` (the official DTU ``normal`` fusion): a reference pixel whose round trip
+    through every source lands 2 px away is dropped, 0.5 px away kept. Fronto-parallel cameras
+    250 px of disparity apart; the sources' constant depth ``Z2`` moves the round trip by
+    ``e = 250 (Z / Z2 - 1)`` px along x while the depth differs by under 1 %, so only the pixel
+    bound decides."""
+    height, width, focal, depth, disparity = 2, 264, 100.0, 10.0, 250.0
+    baseline = disparity * depth / focal
+    num_sources = FusionConfig().thres_view  # the default needs this many consistent sources
+    intrinsics = np.tile(np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]],
+                                  np.float32), (num_sources + 1, 1, 1))
+    extrinsics = np.tile(np.eye(4, dtype=np.float32), (num_sources + 1, 1, 1))
+    extrinsics[1:, 0, 3] = -baseline
+    pairs = [(0, list(range(1, num_sources + 1)))]
+    kept = {}
+    for error in (0.5, 2.0):
+        source_depth = focal * baseline / (disparity + error)
+        assert abs(source_depth - depth) / depth < FusionConfig().rel_depth_threshold
+        depths = np.full((num_sources + 1, height, width), source_depth, np.float32)
+        depths[0] = depth
+        result = fuse(depths, np.ones_like(depths), None, intrinsics, extrinsics, pairs,
+                      method=None, config=FusionConfig())
+        kept[error] = int(result.view_masks[0].sum())
+    assert kept[0.5] >= height * 10  # the pixels that see into the sources (x >= 250)
+    assert kept[2.0] == 0

@@ -1,40 +1,29 @@
-"""ctmvs_jax.inference without compiling the network: the confidence rule, atomic writes, weight
-loading (every format and its errors), the compile cache and the pmap batching (with a stand-in
-forward function). The real network runs end to end in ``test_eval_cli.py``."""
+"""The Predictor and the scene pipeline without compiling the network (a stand-in forward
+function): the confidence rule, the compile cache and the pmap batching, atomic writes, the
+per-scan manifest, refusing a used folder, ``overwrite`` replacing a scan whole (also when the new
+run crashes), and reusing depth maps only as one complete set. The real network runs end to end
+in ``test_eval_cli.py``; weights files are ``test_weights.py``."""
 
+import dataclasses
+import hashlib
 import json
-import os
-import subprocess
-import sys
 import textwrap
-import types
 
 import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from flax import serialization
-from flax.traverse_util import flatten_dict
 
-from conftest import REPO_ROOT
-from ctmvs_jax import convert, inference
-from ctmvs_jax.config import CTMVSNetConfig, get_preset
+from conftest import run_on_two_devices, small_model_config
+from ctmvs_jax import demo, scene_outputs as so
+from ctmvs_jax.atomic import atomic_path
+from ctmvs_jax.config import get_preset
 from ctmvs_jax.data import io as mvs_io
+from ctmvs_jax.evaluation import build_eval_dataset, infer_scene, run_evaluation, scan_views
+from ctmvs_jax.predictor import Predictor, fused_confidence, resize_bilinear_cv2
 
-SMALL = CTMVSNetConfig(ndepths=(16, 8, 8))
-
-
-@pytest.fixture(scope="module")
-def small_variables():
-    return inference.random_variables(SMALL, seed=3)
-
-
-def _assert_same_tree(a, b):
-    fa, fb = flatten_dict(a), flatten_dict(b)
-    assert fa.keys() == fb.keys()
-    for key in fa:
-        np.testing.assert_array_equal(np.asarray(fa[key]), np.asarray(fb[key]), err_msg=str(key))
+SMALL = small_model_config()
 
 
 # -- presets ----------------------------------------------------------------------------------
@@ -54,14 +43,14 @@ def test_dtu_preset_is_the_official_test_setting():
                                      ((40, 60), (16, 24))])
 def test_resize_bilinear_matches_cv2_inter_linear(src, dst):
     x = np.random.default_rng(0).uniform(size=src).astype(np.float32)
-    ours = np.asarray(inference.resize_bilinear(jnp.asarray(x), dst))
+    ours = np.asarray(resize_bilinear_cv2(jnp.asarray(x), dst))
     np.testing.assert_allclose(ours, cv2.resize(x, (dst[1], dst[0])), atol=2e-6)
 
 
 def test_fused_confidence_is_the_official_product():
     rng = np.random.default_rng(1)
     c1, c2, c3 = (rng.uniform(size=(2, 64 // s, 96 // s)).astype(np.float32) for s in (4, 2, 1))
-    ours = np.asarray(inference.fused_confidence([c1, c2, c3], (64, 96)))
+    ours = np.asarray(fused_confidence([c1, c2, c3], (64, 96)))
     for b in range(2):  # test.py: photometric_confidence * resize(conf_1) * resize(conf_2)
         expected = c3[b] * cv2.resize(c1[b], (96, 64)) * cv2.resize(c2[b], (96, 64))
         np.testing.assert_allclose(ours[b], expected, rtol=1e-5, atol=1e-7)
@@ -71,104 +60,18 @@ def test_fused_confidence_is_the_official_product():
 
 def test_atomic_writes_leave_old_file_or_complete_new_one(tmp_path):
     target = tmp_path / "depth_est" / "00000000.pfm"
-    inference.write_pfm_atomic(target, np.full((4, 6), 7.0, np.float32))
+    so.write_pfm_atomic(target, np.full((4, 6), 7.0, np.float32))
     with pytest.raises(RuntimeError, match="crash"):
-        with inference.atomic_path(target) as tmp:
+        with atomic_path(target) as tmp:
             tmp.write_bytes(b"Pf\n6 4\n-1.0\n" + b"\0" * 10)  # truncated payload
             raise RuntimeError("crash mid-write")
     np.testing.assert_array_equal(mvs_io.read_pfm(target)[0], 7.0)
     assert sorted(p.name for p in target.parent.iterdir()) == ["00000000.pfm"]  # no temp left
     assert (target.stat().st_mode & 0o777) == 0o644
     camera = mvs_io.Camera(np.eye(4), np.diag([100.0, 100.0, 1.0]), 425.0, 2.5, 192, 905.0)
-    inference.write_cam_atomic(tmp_path / "cams" / "00000000_cam.txt", camera)
+    so.write_cam_atomic(tmp_path / "cams" / "00000000_cam.txt", camera)
     back = mvs_io.read_cam(tmp_path / "cams" / "00000000_cam.txt")
     assert (back.depth_min, back.num_depth, back.depth_max) == (425.0, 192, 905.0)
-
-
-# -- weights ----------------------------------------------------------------------------------
-
-def test_random_variables_fit_the_model(small_variables):
-    template = flatten_dict(inference.template_variables(SMALL))
-    flat = flatten_dict(small_variables)
-    assert flat.keys() == template.keys()
-    assert all(flat[k].shape == template[k].shape and flat[k].dtype == np.float32 for k in flat)
-    offsets = [k for k in flat if "conv_offset_mask" in k and k[-1] == "kernel"]
-    assert offsets and all(not flat[k].any() for k in offsets)  # zero-initialised as official
-
-
-@pytest.mark.parametrize("prefix", ["", "state_dict/", "module."])
-def test_load_npz_state_dict(tmp_path, small_variables, prefix):
-    state_dict = {prefix + k: v for k, v in convert.flax_to_torch(small_variables).items()}
-    path = tmp_path / "weights.npz"
-    convert.save_state_dict_npz(path, state_dict)
-    _assert_same_tree(inference.load_variables(path, SMALL), small_variables)
-
-
-def test_load_msgpack_and_content_sniffing(tmp_path, small_variables):
-    path = tmp_path / "weights.msgpack"
-    inference.save_variables_msgpack(path, small_variables)
-    _assert_same_tree(inference.load_variables(path, SMALL, (2, 32, 32)), small_variables)
-    unnamed = tmp_path / "weights.bin"
-    unnamed.write_bytes(path.read_bytes())
-    assert inference.checkpoint_kind(unnamed) == "msgpack"
-    inference.save_variables_npz(tmp_path / "w.npz", small_variables)
-    os.replace(tmp_path / "w.npz", tmp_path / "w_no_suffix")
-    assert inference.checkpoint_kind(tmp_path / "w_no_suffix") == "npz"
-
-
-def test_load_errors_name_the_problem(tmp_path, small_variables):
-    with pytest.raises(FileNotFoundError, match=str(tmp_path / "nope.ckpt")):
-        inference.load_variables(tmp_path / "nope.ckpt", SMALL)
-    # msgpack with one leaf missing and one mis-shaped
-    tree = jax.tree.map(np.asarray, small_variables)
-    del tree["params"]["feature"]["conv0_0"]["conv"]["kernel"]
-    tree["params"]["AMT"] = jax.tree.map(lambda a: np.zeros(a.shape + (1,), a.dtype),
-                                         tree["params"]["AMT"])
-    path = tmp_path / "bad.msgpack"
-    path.write_bytes(serialization.to_bytes(tree))
-    with pytest.raises(inference.CheckpointError) as err:
-        inference.load_variables(path, SMALL)
-    message = str(err.value)
-    assert ("missing: params/feature/conv0_0/conv/kernel (official feature.conv0.0.conv.weight)"
-            in message)
-    assert "model expects" in message and str(path) in message
-    # an npz of another architecture
-    npz = tmp_path / "other.npz"
-    inference.save_variables_npz(npz, small_variables)
-    with pytest.raises(inference.CheckpointError, match="mis-shaped keys"):
-        inference.load_variables(npz, CTMVSNetConfig(ndepths=(16, 16, 8)))
-    junk = tmp_path / "junk.weights"
-    junk.write_bytes(b"hello")
-    with pytest.raises(inference.CheckpointError, match="cannot tell the checkpoint format"):
-        inference.load_variables(junk, SMALL)
-
-
-def test_torch_checkpoint_without_torch_is_a_clear_import_error(tmp_path, monkeypatch):
-    path = tmp_path / "model_dtu.ckpt"
-    path.write_bytes(b"\x80\x02not really")
-    monkeypatch.setitem(sys.modules, "torch", None)  # import torch -> ImportError
-    with pytest.raises(ImportError, match="needs torch"):
-        inference.load_variables(path, SMALL)
-
-
-def test_orbax_directory_is_delegated_to_train(tmp_path, monkeypatch, small_variables):
-    ckpt = tmp_path / "checkpoints"
-    ckpt.mkdir()
-    monkeypatch.setitem(sys.modules, "ctmvs_jax.train", types.ModuleType("ctmvs_jax.train"))
-    with pytest.raises(inference.CheckpointError,
-                       match=r"needs ctmvs_jax\.train\.restore_variables\(path\[, template\]\)"):
-        inference.load_variables(ckpt, SMALL)
-    seen = {}
-
-    def restore_variables(path, template):
-        seen["args"] = (path, template)
-        return small_variables
-
-    module = types.ModuleType("ctmvs_jax.train")
-    module.restore_variables = restore_variables
-    monkeypatch.setitem(sys.modules, "ctmvs_jax.train", module)
-    _assert_same_tree(inference.load_variables(ckpt, SMALL), small_variables)
-    assert seen["args"][0] == ckpt and "params" in seen["args"][1]
 
 
 # -- predictor --------------------------------------------------------------------------------
@@ -180,8 +83,12 @@ def _fake_forward(variables, images, proj, depth_values):
     lead = depth.shape[:-2]
     stages = (jnp.full(lead + (h // 4, w // 4), 0.5), jnp.full(lead + (h // 2, w // 2), 0.5),
               jnp.ones_like(depth))
-    return {"depth": depth, "confidence": inference.fused_confidence(stages, (h, w)),
+    return {"depth": depth, "confidence": fused_confidence(stages, (h, w)),
             "stage_confidences": stages}
+
+
+def _fake_variables(w: float) -> dict:
+    return {"params": {"w": np.float32(w)}, "batch_stats": {}}
 
 
 def _sample(views, height, width, seed):
@@ -193,8 +100,8 @@ def _sample(views, height, width, seed):
 
 
 def test_predictor_compiles_once_per_shape_and_keeps_order():
-    predictor = inference.Predictor({"params": {"w": np.float32(2.0)}, "batch_stats": {}},
-                                    forward_fn=_fake_forward, devices=jax.local_devices()[:1])
+    predictor = Predictor(_fake_variables(2.0), forward_fn=_fake_forward,
+                          devices=jax.local_devices()[:1])
     samples = [_sample(2, 32, 32, 0), _sample(2, 32, 64, 1), _sample(2, 32, 32, 2),
                _sample(3, 32, 32, 3)]
     first = predictor.predict(samples)
@@ -212,11 +119,11 @@ def test_predictor_compiles_once_per_shape_and_keeps_order():
 
 
 def test_with_variables_reuses_the_compiled_network():
-    predictor = inference.Predictor({"params": {"w": np.float32(2.0)}, "batch_stats": {}},
-                                    forward_fn=_fake_forward, devices=jax.local_devices()[:1])
+    predictor = Predictor(_fake_variables(2.0), forward_fn=_fake_forward,
+                          devices=jax.local_devices()[:1])
     sample = _sample(2, 32, 32, 0)
     first = predictor.predict([sample])[0]
-    other = predictor.with_variables({"params": {"w": np.float32(-1.0)}, "batch_stats": {}})
+    other = predictor.with_variables(_fake_variables(-1.0))
     second = other.predict([sample])[0]
     assert other.compiled_shapes == predictor.compiled_shapes == ((2, 32, 32, 8),)
     np.testing.assert_allclose(second.depth, sample["images"][0, 0] * -1.0 + 0.0, rtol=1e-6)
@@ -230,11 +137,10 @@ def test_predictor_pmaps_over_devices_and_pads_the_last_batch(tmp_path):
     """Two forced host devices, five reference views, two per device: batches of 4, the last
     one padded from 1 to 4."""
     script = textwrap.dedent(f"""
-        import json, sys
+        import json
         import numpy as np, jax
-        sys.path.insert(0, {str(REPO_ROOT / 'tests')!r})
         from test_inference import _fake_forward, _sample
-        from ctmvs_jax.inference import Predictor
+        from ctmvs_jax.predictor import Predictor
         p = Predictor({{"params": {{"w": np.float32(3.0)}}, "batch_stats": {{}}}},
                       forward_fn=_fake_forward, per_device_batch=2)
         samples = [_sample(2, 32, 32, s) for s in range(5)]
@@ -244,11 +150,136 @@ def test_predictor_pmaps_over_devices_and_pads_the_last_batch(tmp_path):
         print(json.dumps({{"devices": p.num_devices, "batch": p.batch_size, "n": len(out),
                           "compiled": len(p.compiled_shapes), "err": err}}))
     """)
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu")
-    done = subprocess.run([sys.executable, "-c", script], cwd=REPO_ROOT, env=env,
-                          capture_output=True, text=True, timeout=240)
+    done = run_on_two_devices(script, timeout=240)
     assert done.returncode == 0, done.stderr[-3000:]
     result = json.loads(done.stdout.strip().splitlines()[-1])
     assert result == {"devices": 2, "batch": 4, "n": 5, "compiled": 1, "err": result["err"]}
     assert result["err"] < 1e-5
+
+
+# -- the scene pipeline: manifest, refusal, overwrite, reuse ----------------------------------
+
+VIEWS = 4
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """A 4-view 64x96 DTU-eval scene and its config (3 views per sample)."""
+    root = demo.make_demo_scene(tmp_path_factory.mktemp("scene") / "data", seed=1, height=64,
+                                width=96, num_views=VIEWS)
+    config = get_preset("synthetic")
+    data = dataclasses.replace(config.data, dataset="dtu_eval", root=str(root), num_views=3)
+    return dataclasses.replace(config, model=SMALL, data=data)
+
+
+@pytest.fixture(scope="module")
+def fake_predictor():
+    return Predictor(_fake_variables(2.0), SMALL, forward_fn=_fake_forward,
+                     devices=jax.local_devices()[:1])
+
+
+class _CrashAfter:
+    """A predictor that fails on its ``n``-th call (a run dying mid-scan)."""
+
+    def __init__(self, predictor, n):
+        self.inner, self.n, self.calls = predictor, n, 0
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def predict(self, samples):
+        self.calls += 1
+        if self.calls >= self.n:
+            raise RuntimeError("killed mid-scan")
+        return self.inner.predict(samples)
+
+
+def _evaluate(config, out, predictor, weights, **kwargs):
+    return run_evaluation(config, out, variables=None, predictor=predictor, scans=["scan1"],
+                          run_fusion=False,
+                          run_metrics=False, previews=False, progress=False, weights=weights,
+                          **kwargs)
+
+
+def _depth(out, view):
+    return mvs_io.read_pfm(out / "scan1" / "depth_est" / f"{view:08d}.pfm")[0]
+
+
+def test_the_manifest_records_what_produced_each_depth_map(scene, fake_predictor, tmp_path):
+    weights = {"checkpoint": "/ckpt/a.npz", "sha256": "ab" * 32, "random_weights": False}
+    summary = _evaluate(scene, tmp_path, fake_predictor, weights)
+    manifest = json.loads((tmp_path / "scan1" / so.MANIFEST_NAME).read_text())
+    assert manifest["weights"] == weights and manifest["complete"] is True
+    assert manifest["expected_views"] == list(range(VIEWS)) and manifest["resolution"] == [64, 96]
+    assert manifest["config_digest"] == so.config_digest(scene.model, scene.data)
+    for view in range(VIEWS):
+        record = manifest["views"][str(view)]
+        depth_file = tmp_path / "scan1" / "depth_est" / f"{view:08d}.pfm"
+        assert record["depth_sha256"] == hashlib.sha256(depth_file.read_bytes()).hexdigest()
+    assert summary["checkpoint"] == "/ckpt/a.npz" and summary["random_weights"] is False
+    assert summary["per_scan"]["scan1"]["provenance"]["weights"] == weights
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging left
+    # another digest for other inputs, the same for another data root or loader threads
+    other = dataclasses.replace(scene.data, num_views=2)
+    assert so.config_digest(scene.model, other) != manifest["config_digest"]
+    moved = dataclasses.replace(scene.data, root="/elsewhere", num_workers=7)
+    assert so.config_digest(scene.model, moved) == manifest["config_digest"]
+
+
+def test_a_new_run_into_a_used_folder_is_refused(scene, fake_predictor, tmp_path):
+    _evaluate(scene, tmp_path, fake_predictor, {"checkpoint": "first"})
+    before = _depth(tmp_path, 0)
+    second = fake_predictor.with_variables(_fake_variables(-5.0))
+    with pytest.raises(so.OutputsError, match=r"already holds depth maps of scan1 .*--overwrite"):
+        _evaluate(scene, tmp_path, second, {"checkpoint": "second"})
+    np.testing.assert_array_equal(_depth(tmp_path, 0), before)
+    with pytest.raises(so.OutputsError, match="--overwrite"):  # the pipeline's own entry too
+        infer_scene(second, build_eval_dataset(scene.data, ["scan1"]), "scan1", tmp_path, progress=False)
+    assert json.loads((tmp_path / "eval_summary.json").read_text())["checkpoint"] == "first"
+
+
+def test_overwrite_replaces_a_scan_whole_even_when_the_new_run_crashes(scene, fake_predictor,
+                                                                       tmp_path):
+    _evaluate(scene, tmp_path, fake_predictor, {"checkpoint": "first"})
+    old = [_depth(tmp_path, v) for v in range(VIEWS)]
+    second = fake_predictor.with_variables(_fake_variables(-5.0))
+    with pytest.raises(RuntimeError, match="killed mid-scan"):  # dies after view 0 is written
+        _evaluate(scene, tmp_path, _CrashAfter(second, 2), {"checkpoint": "second"},
+                  overwrite=True)
+    for view in range(VIEWS):  # the old set, complete and still consistent with its manifest
+        np.testing.assert_array_equal(_depth(tmp_path, view), old[view])
+    manifest = so.verify_scan(tmp_path / "scan1", range(VIEWS))
+    assert manifest["weights"] == {"checkpoint": "first"}
+    assert not (tmp_path / "eval_summary.json").exists()  # no stale claim of a complete run
+    _evaluate(scene, tmp_path, second, {"checkpoint": "second"}, overwrite=True)
+    manifest = so.verify_scan(tmp_path / "scan1", range(VIEWS))
+    assert manifest["weights"] == {"checkpoint": "second"}
+    for view in range(VIEWS):
+        assert not np.array_equal(_depth(tmp_path, view), old[view])
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test_reuse_refuses_incomplete_or_mixed_sets_and_keeps_the_provenance(scene, fake_predictor,
+                                                                         tmp_path):
+    weights = {"checkpoint": None, "random_weights": True, "seed": 3}
+    _evaluate(scene, tmp_path, fake_predictor, weights)
+    reused = _evaluate(scene, tmp_path, None, None, run_inference=False)
+    assert reused["random_weights"] is True and reused["checkpoint"] is None
+    assert reused["per_scan"]["scan1"]["provenance"]["weights"] == weights
+    assert reused["reused_depth_maps"] is True
+    scan_dir = tmp_path / "scan1"
+    # a view of another run beside these ones, and one missing
+    so.write_pfm_atomic(scan_dir / "depth_est" / "00000002.pfm", np.zeros((64, 96), np.float32))
+    (scan_dir / "depth_est" / "00000003.pfm").unlink()
+    with pytest.raises(so.OutputsError) as err:
+        _evaluate(scene, tmp_path, None, None, run_inference=False)
+    message = str(err.value)
+    assert "missing views 3" in message and "views 2 differ" in message
+    assert "\n" not in message
+    so.write_pfm_atomic(scan_dir / "depth_est" / "00000007.pfm", np.zeros((64, 96), np.float32))
+    with pytest.raises(so.OutputsError, match="views 7 not written by the run"):
+        so.verify_scan(scan_dir, [0, 1])
+    (scan_dir / so.MANIFEST_NAME).unlink()
+    with pytest.raises(so.OutputsError, match="no manifest.json"):
+        so.verify_scan(scan_dir, [0, 1])
+    assert scan_views(build_eval_dataset(scene.data, ["scan1"]), "scan1") == list(range(VIEWS))

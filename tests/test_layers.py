@@ -1,8 +1,5 @@
 """Layers: the sub-pixel transposed convolution and PyTorch-exact BatchNorm."""
 
-import os
-import subprocess
-import sys
 import textwrap
 
 import jax
@@ -10,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import run_on_two_devices
 from ctmvs_jax.layers import BatchNorm, conv3d_depth_folded, conv_nd, conv_transpose_subpixel
 
 
@@ -186,8 +184,6 @@ SYNC_BN_SCRIPT = textwrap.dedent("""
 
 
 def test_synchronised_batchnorm_on_two_devices_equals_one_device():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    result = subprocess.run([sys.executable, "-c", SYNC_BN_SCRIPT], capture_output=True, text=True,
-                            env=env, timeout=300)
+    result = run_on_two_devices(SYNC_BN_SCRIPT, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
     assert "SYNC_BN_OK" in result.stdout

@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 
 from ctmvs_jax import losses
+from ctmvs_jax.data.samples import STAGES
 from ctmvs_jax.geometry import compose_projection
 from ctmvs_jax.losses import (LossWeights, batch_depth_metrics, cascade_loss, cross_entropy_loss,
                               depth_metrics, nearest_hypothesis_index, smooth_l1)
 
 # Jitted once per shape: op-by-op dispatch would compile every primitive separately.
-feature_metric_loss = jax.jit(losses.feature_metric_loss, static_argnames=("clamp", "eps"))
+feature_metric_loss = jax.jit(losses.feature_metric_loss, static_argnames=("clamp", "eps", "form"))
 feature_metric_weight = jax.jit(losses.feature_metric_weight, static_argnames=("clamp", "eps"))
 reproject_through_source = jax.jit(losses.reproject_through_source)
 cascade_loss = jax.jit(cascade_loss, static_argnames=("weights",))
@@ -52,10 +53,10 @@ def fm_inputs(batch=1, predicted=PREDICTED):
         proj_matrices=stereo_proj(batch))
 
 
-def fm(inputs, feature_ori, feature_amt, clamp=losses.PAPER_FM_CLAMP):
+def fm(inputs, feature_ori, feature_amt, clamp=losses.PAPER_FM_CLAMP, form="hybrid"):
     return feature_metric_loss(inputs["depth_pred"], inputs["depth_gt"], inputs["mask"],
                                feature_ori, feature_amt, inputs["src_depths"], inputs["src_masks"],
-                               inputs["proj_matrices"], clamp=clamp, eps=losses.FM_EPS)
+                               inputs["proj_matrices"], clamp=clamp, eps=losses.FM_EPS, form=form)
 
 
 # ---------------------------------------------------------------------------------------------- CE
@@ -130,9 +131,49 @@ def test_fm_is_zero_where_amt_leaves_features_unchanged():
 def test_fm_value_on_a_linear_feature_ramp(scale, clamp, expected_ratio):
     inputs = fm_inputs(batch=2)
     features = ramp_features(batch=2)
-    loss = fm(inputs, features, scale * features, clamp=clamp)
+    loss = fm(inputs, features, scale * features, clamp=clamp, form="hybrid")
     error = smooth_l1(np.float32(PREDICTED - PLANE))  # the same at every valid pixel
     np.testing.assert_allclose(loss, math.log(expected_ratio) * float(error), rtol=1e-5)
+
+
+@pytest.mark.parametrize("form", ["paper", "hybrid", "official"])
+def test_fm_forms_hand_computed(form):
+    """The three FM forms on the ramp (Upsilon = log 1.5 wherever a view is valid), with half of
+    the reference mask off: the paper / hybrid forms average over valid pixels, the official
+    one over all pixels with the weight inside its smooth-L1 (no mask)."""
+    inputs = fm_inputs(batch=1, predicted=PLANE + 4.0)  # error 4 mm: smooth-L1 != |e|
+    inputs["mask"][:, :, : W // 2] = 0.0
+    features = ramp_features(batch=1)
+    weight, has_view = feature_metric_weight(inputs["depth_pred"], features, 1.5 * features,
+                                             inputs["src_depths"], inputs["src_masks"],
+                                             inputs["proj_matrices"])
+    has_view = np.asarray(has_view)[0]
+    assert 0 < has_view.mean() < 1  # some pixels have no valid source view (left border)
+    # float32 round trips of a ~0.01 px disparity change: the ratio is 1.5 to ~1e-3
+    np.testing.assert_allclose(np.asarray(weight)[0][has_view], math.log(1.5), rtol=2e-3)
+    upsilon, error = math.log(1.5), 4.0
+
+    def huber(x):
+        return 0.5 * x * x if abs(x) < 1 else abs(x) - 0.5
+
+    valid = has_view & (inputs["mask"][0] > 0.5)
+    if form == "paper":  # Upsilon * ||D - D_gt||_2, mean over the valid pixels
+        expected = upsilon * error
+    elif form == "hybrid":
+        expected = upsilon * huber(error)
+    else:  # smooth_l1(Upsilon D - Upsilon D_gt) over every pixel; Upsilon = 0 without a view
+        expected = huber(upsilon * error) * has_view.mean()
+    assert valid.any()
+    loss = fm(inputs, features, 1.5 * features, form=form)
+    np.testing.assert_allclose(float(loss), expected, rtol=3e-3)
+
+
+def test_fm_rejects_an_unknown_form():
+    inputs = fm_inputs()
+    with pytest.raises(ValueError, match="form"):
+        losses.feature_metric_loss(inputs["depth_pred"], inputs["depth_gt"], inputs["mask"],
+                                   ramp_features(), ramp_features(), inputs["src_depths"],
+                                   inputs["src_masks"], inputs["proj_matrices"], form="l2")
 
 
 def test_fm_is_per_sample_independent_and_jits():
@@ -224,7 +265,7 @@ def test_fm_averages_the_views():
 def _toy_outputs_and_batch(fm_inputs_too=False):
     rng = np.random.default_rng(5)
     outputs, batch = {}, {"depth": {}, "mask": {}}
-    for stage, size in zip(losses.STAGE_NAMES, (4, 8, 16)):
+    for stage, size in zip(STAGES, (4, 8, 16)):
         logits = rng.normal(size=(1, 8, size, size)).astype(np.float32)
         prob = np.exp(logits) / np.exp(logits).sum(1, keepdims=True)
         hyp = np.broadcast_to(np.linspace(500, 700, 8, dtype=np.float32)[None, :, None, None],
@@ -243,7 +284,7 @@ def test_cascade_loss_weights_the_stages():
     weights = LossWeights(ce_weight=2.0, fm_weight=0.0, stage_weights=(1.0, 0.5, 2.0))
     total, terms = cascade_loss(outputs, batch, weights)
     ce = [float(cross_entropy_loss(outputs[s]["prob_volume"], batch["depth"][s], batch["mask"][s],
-                                   outputs[s]["depth_values"])) for s in losses.STAGE_NAMES]
+                                   outputs[s]["depth_values"])) for s in STAGES]
     np.testing.assert_allclose(total, 2.0 * (ce[0] + 0.5 * ce[1] + 2.0 * ce[2]), rtol=1e-6)
     assert not any(k.endswith("/fm") for k in terms)  # fm_weight = 0: not even computed
     np.testing.assert_allclose(terms["stage2/ce"], ce[1], rtol=1e-6)
@@ -251,7 +292,7 @@ def test_cascade_loss_weights_the_stages():
 
 def test_cascade_loss_adds_the_fm_term():
     outputs, batch = _toy_outputs_and_batch()
-    for stage, size in zip(losses.STAGE_NAMES, (4, 8, 16)):
+    for stage, size in zip(STAGES, (4, 8, 16)):
         proj = np.zeros((1, 2, 2, 4, 4), np.float32)
         proj[:, :, 0] = np.eye(4)
         proj[:, 1, 0, 0, 3] = -BASELINE
@@ -261,7 +302,7 @@ def test_cascade_loss_adds_the_fm_term():
         batch.setdefault("src_masks", {})[stage] = np.ones((1, 1, size, size), np.float32)
         outputs[stage]["feature_amt"] = outputs[stage]["feature_ori"] * 1.5
     total, terms = cascade_loss(outputs, batch, LossWeights())
-    expected = sum(2.0 * terms[f"{s}/ce"] + 1.2 * terms[f"{s}/fm"] for s in losses.STAGE_NAMES)
+    expected = sum(2.0 * terms[f"{s}/ce"] + 1.2 * terms[f"{s}/fm"] for s in STAGES)
     np.testing.assert_allclose(total, expected, rtol=1e-6)
 
 

@@ -12,6 +12,7 @@ from scipy.spatial import cKDTree
 from ctmvs_jax import metrics
 from ctmvs_jax.metrics import (dtu_evaluate, evaluate_dtu_scans, format_dtu_table,
                                load_dtu_sample_set, reduce_points, save_results, tnt_fscore)
+from ctmvs_jax.ply import read_ply, write_ply
 
 
 def plane_grid(spacing=0.5, half=20.0, normal=(0.0, 0.0, 1.0), skip_band=None):
@@ -163,8 +164,6 @@ def test_load_dtu_sample_set_and_errors(tmp_path):
 
 @pytest.mark.parametrize("executor", ["thread", "process"])
 def test_evaluate_dtu_scans_in_parallel_and_save(tmp_path, executor):
-    from ctmvs_jax.fusion import write_ply
-
     gt, normal = plane_grid(spacing=0.5, half=10.0)
     bb = np.array([[-15.0, -15.0, -15.0], [15.0, 15.0, 15.0]])
     offsets = {1: 0.25, 4: 0.75}
@@ -226,20 +225,20 @@ def test_voxel_downsample_averages_per_voxel():
     np.testing.assert_allclose(sorted(map(tuple, out)), [(0.2, 0.2, 0.2), (1.2, 0.0, 0.0)])
 
 
-def test_depth_metrics():
+def test_depth_errors():
     gt = np.array([[100.0, 200.0, 0.0], [300.0, 400.0, 500.0]])
     pred = np.array([[101.0, 195.0, 50.0], [303.0, 400.0, np.nan]])
-    m = metrics.depth_metrics(pred, gt)           # valid: gt > 0 and finite -> 4 pixels
+    m = metrics.depth_errors(pred, gt)           # valid: gt > 0 and finite -> 4 pixels
     assert m["n_valid"] == 4
     assert m["abs_err"] == pytest.approx((1 + 5 + 3 + 0) / 4)
     assert m["within_2"] == pytest.approx(50.0)
     assert m["within_4"] == pytest.approx(75.0)
     assert m["within_8"] == pytest.approx(100.0)
     assert m["rmse"] == pytest.approx(np.sqrt((1 + 25 + 9) / 4))
-    masked = metrics.depth_metrics(pred, gt, mask=np.array([[True, False, False], [False, True, False]]))
+    masked = metrics.depth_errors(pred, gt, mask=np.array([[True, False, False], [False, True, False]]))
     assert masked["n_valid"] == 2 and masked["abs_err"] == pytest.approx(0.5)
     with pytest.raises(ValueError, match="shape"):
-        metrics.depth_metrics(pred[:1], gt)
+        metrics.depth_errors(pred[:1], gt)
 
 
 def test_save_results_generic(tmp_path):
@@ -251,10 +250,22 @@ def test_save_results_generic(tmp_path):
     assert md.startswith("# T&T") and "| Family | 0.9 | 0.8 | 0.847 |" in md
 
 
-def test_read_ply_of_an_empty_cloud_is_empty(tmp_path):
-    from ctmvs_jax.fusion import write_ply
-    from ctmvs_jax.metrics import read_ply
+def test_write_json_is_strict_json(tmp_path):
+    """The one JSON writer: numpy values become Python values, named tuples dicts, paths
+    strings and non-finite floats null (strict JSON), atomically."""
+    from ctmvs_jax.atomic import write_json
 
+    value = {"score": metrics.FScore(np.float32(0.5), 0.25, np.nan), 3: np.arange(2),
+             "path": tmp_path, "inf": [np.float64(np.inf)], "ok": np.bool_(True)}
+    write_json(tmp_path / "out" / "x.json", value)
+    text = (tmp_path / "out" / "x.json").read_text()
+    assert json.loads(text) == {"score": {"precision": 0.5, "recall": 0.25, "fscore": None},
+                                "3": [0, 1], "path": str(tmp_path), "inf": [None], "ok": True}
+    assert "NaN" not in text and "Infinity" not in text
+    assert [p.name for p in (tmp_path / "out").iterdir()] == ["x.json"]
+
+
+def test_read_ply_of_an_empty_cloud_is_empty(tmp_path):
     write_ply(tmp_path / "empty.ply", np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8))
     points, colors = read_ply(tmp_path / "empty.ply")
     assert points.shape == (0, 3) and colors is None

@@ -7,10 +7,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import small_model_config
 from ctmvs_jax.config import CTMVSNetConfig
 from ctmvs_jax.model import CTMVSNet, check_image_size
 
-SMALL = CTMVSNetConfig(ndepths=(16, 8, 8))
+SMALL = small_model_config()
 
 
 def _inputs(batch, views, height, width, num_depth=32, seed=0):
@@ -64,6 +65,14 @@ def test_output_shapes(small, batch, views, height, width):
         assert o["depth_values"].shape == (batch, d, h, w)
         assert o["feature_ori"].shape == o["feature_amt"].shape == (batch, h, w, c)
         np.testing.assert_allclose(np.asarray(o["prob_volume"]).sum(1), 1.0, rtol=1e-5)
+        # winner-take-all: the hypothesis of the most probable bin (not an expectation), where
+        # the top two bins differ by more than float noise
+        prob = np.asarray(o["prob_volume"])
+        top2 = np.sort(prob, axis=1)[:, -2:]
+        decided = top2[:, 1] - top2[:, 0] > 1e-5
+        assert decided.mean() > 0.5
+        wta = np.take_along_axis(np.asarray(o["depth_values"]), prob.argmax(1)[:, None], 1)[:, 0]
+        np.testing.assert_array_equal(np.asarray(o["depth"])[decided], wta[decided])
     assert out["depth"].shape == (batch, height, width)
     assert np.isfinite(np.asarray(out["depth"])).all()
 
@@ -149,3 +158,35 @@ def test_bfloat16_compute_keeps_float32_params(small):
     # same float32 weights: bfloat16 features stay close to the float32 ones
     a, b = np.asarray(out["stage1"]["feature_amt"], np.float32), np.asarray(ref["stage1"]["feature_amt"])
     assert np.abs(a - b).mean() < 0.05 * np.abs(b).mean()
+
+
+def test_depth_from_probability_is_winner_take_all_on_a_bimodal_volume():
+    """Two peaks at hypotheses 1 and 6 (the second slightly higher): the depth is the second
+    peak's hypothesis, not the expectation between them (soft-argmax would give ~3.6 bins)."""
+    from ctmvs_jax.model import depth_from_probability
+
+    depth_values = np.array([400.0, 410.0, 420.0, 430.0, 440.0, 450.0, 460.0, 470.0], np.float32)
+    prob = np.full((1, 8, 2, 3), 0.01, np.float32)
+    prob[0, 1] = 0.4
+    prob[0, 6] = 0.5
+    prob /= prob.sum(axis=1, keepdims=True)
+    hypotheses = np.broadcast_to(depth_values[None, :, None, None], prob.shape)
+    depth, confidence = depth_from_probability(jnp.asarray(prob), jnp.asarray(hypotheses))
+    np.testing.assert_array_equal(np.asarray(depth), 460.0)
+    np.testing.assert_allclose(np.asarray(confidence), prob[:, 6], rtol=1e-6)
+    expectation = (prob * hypotheses).sum(axis=1)
+    assert np.abs(expectation - 460.0).min() > 20.0  # the bimodal case tells the rules apart
+
+
+def test_depth_from_probability_takes_the_first_hypothesis_on_ties():
+    from ctmvs_jax.model import depth_from_probability
+
+    prob = np.zeros((2, 5, 1, 2), np.float32)
+    prob[:, [1, 3]] = 0.5  # exact tie between hypotheses 1 and 3
+    prob[1, :, 0, 1] = 0.2  # a flat column: all five tie
+    hypotheses = np.broadcast_to(np.arange(5, dtype=np.float32)[None, :, None, None] * 10 + 500,
+                                 prob.shape)
+    depth, confidence = depth_from_probability(jnp.asarray(prob), jnp.asarray(hypotheses))
+    np.testing.assert_array_equal(np.asarray(depth), [[[510.0, 510.0]], [[510.0, 500.0]]])
+    np.testing.assert_array_equal(np.asarray(confidence),
+                                  np.array([[[0.5, 0.5]], [[0.5, 0.2]]], np.float32))

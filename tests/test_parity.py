@@ -13,8 +13,8 @@ import jax
 import numpy as np
 import pytest
 
-from conftest import SHARED_DIR, fixture_model_config
-from ctmvs_jax import convert
+from conftest import SHARED_DIR, fixture_model_config, require_file
+from ctmvs_jax import convert, weights
 from ctmvs_jax.config import CTMVSNetConfig
 from ctmvs_jax.model import CTMVSNet
 
@@ -23,17 +23,9 @@ FIXTURE = Path(os.environ.get("CTMVS_PARITY_FIXTURE",
 NOISE_FACTOR = 10.0
 
 
-def _require_fixture():
-    if not FIXTURE.is_file():
-        message = f"parity fixture not found: {FIXTURE} (set CTMVS_PARITY_FIXTURE)"
-        if os.environ.get("CI"):
-            pytest.fail(message)
-        pytest.skip(message)
-
-
 @pytest.fixture(scope="module")
 def parity():
-    _require_fixture()
+    require_file(FIXTURE, "parity fixture", "CTMVS_PARITY_FIXTURE")
     meta = json.loads(FIXTURE.with_suffix(".json").read_text())
     data = dict(np.load(FIXTURE))
     config = fixture_model_config(meta)
@@ -44,7 +36,7 @@ def parity():
     shapes = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), images, proj, depth_values))
     prefix = meta.get("state_dict_prefix", "state_dict/<key>").split("<")[0]
     state_dict = {k[len(prefix):]: v for k, v in data.items() if k.startswith(prefix)}
-    variables = convert.torch_to_flax(state_dict, shapes)
+    variables = weights.variables_from_state_dict(state_dict, shapes)
 
     @jax.jit
     def run(variables, hypotheses):
@@ -117,14 +109,24 @@ def test_later_stages_teacher_forced(parity, stage):
 
 @pytest.mark.parametrize("stage", [2, 3])
 def test_later_stages_free_running(parity, stage):
-    """Our own cascade: hypotheses from our previous depth must match wherever that depth agrees."""
+    """Our own cascade: the hypotheses from our previous depth, and this stage, match the fixture.
+
+    Precondition (asserted, not skipped): our previous stage picked the official bin at every
+    pixel, as it does on the shipped fixture. A failure says at how many pixels it did not and
+    how many of them are near ties (``test_later_stages_teacher_forced`` checks this stage on
+    the official hypotheses either way).
+    """
     meta, data = parity["meta"], parity["data"]
     prev = stage - 1
     prev_error = np.abs(np.asarray(parity["free"][f"stage{prev}"]["depth"])
                         - data[f"outputs/stage{prev}/depth"])
-    if prev_error.max() > _tol(meta, prev, "depth_max_abs_diff"):
-        pytest.skip(f"stage {prev} picked another bin at a near-tie pixel; the teacher-forced "
-                    f"test covers stage {stage}")
+    flipped = prev_error > _tol(meta, prev, "depth_max_abs_diff")
+    near_tie = data[f"diag/stage{prev}/prob_top1_minus_top2"] <= 2 * _tol(meta, prev,
+                                                                          "prob_volume_max_abs")
+    assert not flipped.any(), (
+        f"stage {prev} picked another bin than the official code at {int(flipped.sum())} pixels "
+        f"({int((flipped & near_tie).sum())} of them near ties), so the free-running stage "
+        f"{stage} cannot be compared")
     out = parity["free"][f"stage{stage}"]
     np.testing.assert_allclose(out["depth_values"], data[f"outputs/stage{stage}/depth_values"],
                                rtol=0, atol=_tol(meta, stage, "hypotheses_max_abs_diff"))
@@ -139,7 +141,7 @@ def test_round_trip_of_official_weights(parity):
     proj = {f"stage{s}": data[f"inputs/proj_matrices/stage{s}"] for s in (1, 2, 3)}
     shapes = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), images, proj,
                                                data["inputs/depth_values"]))
-    back = convert.flax_to_torch(convert.torch_to_flax(state_dict, shapes))
+    back = convert.flax_to_torch(weights.variables_from_state_dict(state_dict, shapes))
     assert set(back) == set(state_dict)
     for key, value in state_dict.items():
         np.testing.assert_array_equal(back[key], value, err_msg=key)

@@ -155,7 +155,8 @@ def test_collate_rejects_ragged_samples():
 def test_pipeline_over_the_dtu_loader(tmp_path):
     scene = synthetic.generate_scene(21, 128, 160, num_views=5)
     root = layouts.write_dtu_train_layout(tmp_path / "dtu", [scene])
-    cfg = dataclasses.replace(get_preset("synthetic").data, root=str(root), num_views=3,
+    cfg = dataclasses.replace(get_preset("synthetic").data, dataset="dtu", root=str(root),
+                              num_views=3, height=128, width=160,
                               train_list=str(root / "train.txt"), train_light_idx=3)
     pipe = Pipeline(DTUTrainDataset(cfg, "train"), batch_size_per_device=2, num_devices=1,
                     seed=0, num_workers=2, prefetch=2)

@@ -1,6 +1,8 @@
 """Training: the schedule, the optimiser (coupled decay, frozen dead branches), the pmapped step
 (2 devices == 1 device on the concatenated batch, in one subprocess), non-finite steps, a
-synthetic run that learns, exact resume, corrupt and mismatched checkpoints, the CLI's errors.
+synthetic run that learns, exact resume, corrupt and mismatched checkpoints, the CLI's errors,
+recovery from a corrupt newest step, SIGTERM stops, unwritable folders and failed saves, and
+resumes refused on changed settings.
 
 One tiny model (ndepths 16/8/8) at 64x64, N=2, 2 samples per device: every in-process run shares
 one compiled train step and one eval step (``build_step_functions`` caches them).
@@ -8,13 +10,13 @@ one compiled train step and one eval step (``build_step_functions`` caches them)
 
 import bisect
 import dataclasses
+import json
 import logging
 import os
 import pickle
 import shutil
+import signal
 import struct
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
 
@@ -26,12 +28,13 @@ import pytest
 
 from flax.traverse_util import flatten_dict, unflatten_dict
 
-from conftest import REPO_ROOT
+from conftest import load_script, small_model_config, start_on_two_devices
+from ctmvs_jax import convert, weights
 from ctmvs_jax import train as T
-from ctmvs_jax.config import Config, CTMVSNetConfig, DataConfig, TrainConfig, get_preset
+from ctmvs_jax.config import Config, DataConfig, LossConfig, OptimConfig, TrainConfig, get_preset
 from ctmvs_jax.data import layouts, synthetic
 
-TINY = CTMVSNetConfig(ndepths=(16, 8, 8))
+TINY = small_model_config()
 SIZE, VIEWS, PER_DEVICE = 64, 2, 2
 STEPS_FULL, STEPS_CUT = 6, 3
 LEARNING_EPOCHS = 2
@@ -45,9 +48,10 @@ def make_config(root, **train) -> Config:
     data = DataConfig(dataset="dtu", root=str(root), train_list=str(root / "train.txt"),
                       val_list=str(root / "val.txt"), num_views=VIEWS, height=SIZE, width=SIZE,
                       num_workers=1, prefetch=2)
-    base = TrainConfig(batch_size=PER_DEVICE, lr=1e-3, warmup_iters=5, lr_milestones=(100,),
-                       epochs=LEARNING_EPOCHS, log_every=2, image_every=4, max_val_batches=4)
-    return Config("test", TINY, data, dataclasses.replace(base, **train))
+    optim = OptimConfig(lr=1e-3, warmup_iters=5, lr_milestones=(100,))
+    base = TrainConfig(batch_size=PER_DEVICE, epochs=LEARNING_EPOCHS, log_every=2, image_every=4,
+                       max_val_batches=4)
+    return Config("test", TINY, data, optim, LossConfig(), dataclasses.replace(base, **train))
 
 
 @pytest.fixture(scope="module")
@@ -64,14 +68,14 @@ def setup(data_root):
 @pytest.fixture(scope="module")
 def first_batch(setup):
     setup.train_pipe.restore({"epoch": 0, "step": 0})
-    batch = T._device_batch(next(iter(setup.train_pipe)))
+    batch = T.device_arrays(next(iter(setup.train_pipe)))
     setup.train_pipe.restore({"epoch": 0, "step": 0})
     return batch
 
 
 # ------------------------------------------------------------------------------ schedule, optimiser
 
-def official_lr(step, config: TrainConfig, steps_per_epoch: int) -> float:
+def official_lr(step, config: OptimConfig, steps_per_epoch: int) -> float:
     """The official WarmupMultiStepLR.get_lr (utils.py), in plain Python."""
     milestones = [m * steps_per_epoch for m in config.lr_milestones]
     factor = 1.0
@@ -83,7 +87,7 @@ def official_lr(step, config: TrainConfig, steps_per_epoch: int) -> float:
 
 @pytest.mark.parametrize("preset", ["dtu", "blendedmvs"])
 def test_schedule_follows_the_official_warmup_multistep(preset):
-    config = get_preset(preset).train
+    config = get_preset(preset).optim
     spe = 1000
     schedule = T.learning_rate_schedule(config, spe)
     steps = [0, 1, 250, 499, 500, 501, 5999, 6000, 7999, 8000, 9999, 10000, 11999, 12000, 13999,
@@ -96,7 +100,7 @@ def test_schedule_follows_the_official_warmup_multistep(preset):
 
 
 def test_adam_has_coupled_decay_and_frozen_leaves_do_not_move():
-    config = TrainConfig(warmup_iters=0)
+    config = OptimConfig(warmup_iters=0)
     params = {"w": jnp.array([1.0, -2.0, 3e-1]), "dead": {"kernel": jnp.array([5.0, -5.0])}}
     grads = {"w": jnp.array([1e-5, -2.0, 0.0]), "dead": {"kernel": jnp.zeros(2)}}
     tx = T.make_optimizer(config, 10, frozen={("dead", "kernel")})
@@ -137,7 +141,8 @@ TWO_DEVICE_SCRIPT = textwrap.dedent("""
     with open(sys.argv[1], "rb") as f:
         job = pickle.load(f)
     assert jax.local_device_count() == 2, jax.devices()
-    steps = T.build_step_functions(job["model"], job["train"], job["steps_per_epoch"], job["frozen"])
+    steps = T.build_step_functions(job["model"], job["optim"], job["loss"], job["steps_per_epoch"],
+                                   job["frozen"])
     state = T.replicate(job["state"])
     # [1 device, 2 samples] -> [2 devices, 1 sample]
     batch = jax.tree.map(lambda x: np.asarray(x).reshape((2, 1) + np.shape(x)[2:]), job["batch"])
@@ -154,15 +159,12 @@ TWO_DEVICE_SCRIPT = textwrap.dedent("""
 def two_device_step(setup, first_batch, tmp_path_factory):
     """Start the 2-device run of one step in a subprocess (it compiles while we do other work)."""
     folder = tmp_path_factory.mktemp("two_devices")
-    job = {"model": TINY, "train": make_config(Path(".")).train,
+    job = {"model": TINY, "optim": make_config(Path(".")).optim, "loss": LossConfig(),
            "steps_per_epoch": setup.train_pipe.steps_per_epoch, "frozen": setup.frozen,
            "state": jax.device_get(setup.state), "batch": first_batch}
     with open(folder / "job.pkl", "wb") as f:
         pickle.dump(job, f)
-    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    process = subprocess.Popen([sys.executable, "-c", TWO_DEVICE_SCRIPT, str(folder / "job.pkl"),
-                                str(folder / "out.pkl")], env=env, stdout=subprocess.PIPE,
-                               stderr=subprocess.STDOUT, text=True)
+    process = start_on_two_devices(TWO_DEVICE_SCRIPT, folder / "job.pkl", folder / "out.pkl")
     yield process, folder / "out.pkl"
     if process.poll() is None:
         process.kill()
@@ -313,7 +315,7 @@ def resume_runs(data_root, tmp_path_factory):
 def test_interrupt_and_resume_equals_an_uninterrupted_run(resume_runs):
     full, cut, resumed = resume_runs["full"], resume_runs["cut"], resume_runs["resumed"]
     assert cut["iteration"] == STEPS_CUT and resumed["iteration"] == full["iteration"] == STEPS_FULL
-    for part in ("params", "batch_stats", "opt_state", "step", "rng"):
+    for part in ("params", "batch_stats", "opt_state", "step", "skipped_steps"):
         for a, b in zip(jax.tree.leaves(getattr(resumed["state"], part)),
                         jax.tree.leaves(getattr(full["state"], part))):
             np.testing.assert_array_equal(a, b, err_msg=part)
@@ -332,7 +334,7 @@ def test_a_corrupt_latest_checkpoint_is_reported_and_the_previous_used(resume_ru
         if path.is_file():
             path.write_bytes(b"\x00garbage" * 3)
     checkpoints = T.Checkpoints(folder)
-    with caplog.at_level(logging.WARNING, logger="ctmvs_jax.train"):
+    with caplog.at_level(logging.WARNING, logger="ctmvs_jax.training"):
         state, meta, step = checkpoints.restore(setup.state)
     checkpoints.close()
     assert step == STEPS_CUT and int(state.step) == STEPS_CUT
@@ -347,9 +349,9 @@ def test_a_checkpoint_of_another_config_is_rejected_clearly(resume_runs, setup):
     flat[path] = np.zeros((3, 3, 3, 16), np.float32)  # a wider FeatureNet
     other = setup.state.replace(params=unflatten_dict(flat))
     checkpoints = T.Checkpoints(resume_runs["full_dir"] / "checkpoints")
-    with pytest.raises(T.CheckpointMismatchError,
+    with pytest.raises(weights.WeightsMismatchError,
                        match=r"params/feature/conv0_0/conv/kernel \(official feature\.conv0\.0\.conv"
-                             r"\.weight\): checkpoint \(3, 3, 3, 8\), config expects \(3, 3, 3, 16\)"):
+                             r"\.weight\): expected \(3, 3, 3, 16\), got \(3, 3, 3, 8\)"):
         checkpoints.restore(other)
     checkpoints.close()
 
@@ -357,12 +359,7 @@ def test_a_checkpoint_of_another_config_is_rejected_clearly(resume_runs, setup):
 # ------------------------------------------------------------------------------ the CLI
 
 def _cli():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("train_cli", REPO_ROOT / "train.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("train.py")
 
 
 def test_cli_reports_a_missing_data_folder(tmp_path, capsys):
@@ -381,22 +378,39 @@ def test_cli_overrides_and_presets(capsys, data_root):
     import json
 
     printed = json.loads(capsys.readouterr().out)
-    assert printed["train"]["lr"] == 5e-4 and printed["model"]["dtype"] == "bfloat16"
+    assert printed["optim"]["lr"] == 5e-4 and printed["model"]["dtype"] == "bfloat16"
     assert printed["data"]["num_views"] == 4 and printed["data"]["height"] == 576
-    assert printed["train"]["lr_milestones"] == [6, 10, 14]
+    assert printed["optim"]["lr_milestones"] == [6, 10, 14]
     assert cli.main(["--preset", "dtu", "--set", "train.nonsense=1", "--print-config"]) == 2
     assert "TrainConfig has no field 'nonsense'" in capsys.readouterr().err
 
 
-def test_restore_variables_from_a_relative_checkpoint_folder(resume_runs, setup, monkeypatch):
+def test_load_variables_from_a_relative_checkpoint_folder(resume_runs, setup, monkeypatch):
     """``--init-from runs/x/checkpoints`` and ``python -m ctmvs_jax.demo export`` take paths
     relative to the working directory (orbax itself wants absolute ones)."""
     monkeypatch.chdir(resume_runs["full_dir"])
     template = {"params": setup.state.params, "batch_stats": setup.state.batch_stats}
-    variables = T.restore_variables("checkpoints", template)
+    variables = weights.load_variables("checkpoints", template=template)
     for a, b in zip(jax.tree.leaves(variables["params"]),
                     jax.tree.leaves(resume_runs["full"]["state"].params)):
         np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("prefix", ["state_dict/", "module."])
+def test_init_from_reads_prefixed_state_dicts(data_root, resume_runs, prefix, tmp_path):
+    """``train.init_from`` goes through ctmvs_jax.weights like eval.py: a ``state_dict/``- or
+    ``module.``-prefixed official-name .npz (which the old loader refused) starts the run with
+    exactly its weights."""
+    trained = resume_runs["full"]["state"]
+    source = jax.device_get({"params": trained.params, "batch_stats": trained.batch_stats})
+    path = tmp_path / "init.npz"
+    weights.save_state_dict_npz(path, {prefix + k: v
+                                       for k, v in convert.flax_to_torch(source).items()})
+    started = T.setup_training(make_config(data_root, init_from=str(path)))
+    got = {"params": started.state.params, "batch_stats": started.state.batch_stats}
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(source)):
+        np.testing.assert_array_equal(a, b)
+    assert int(started.state.step) == 0
 
 
 def test_the_best_checkpoint_survives_a_restart(tmp_path):
@@ -413,3 +427,178 @@ def test_the_best_checkpoint_survives_a_restart(tmp_path):
     second.save(4, state, {"i": 4})  # an intermediate checkpoint without validation
     second.close()
     assert T.Checkpoints(tmp_path, keep=1).steps() == [1, 4]
+
+
+# ------------------------------------------------------------------------------ recovery and stops
+
+def _reused(setup, total: int) -> T.TrainingSetup:
+    """The module's set-up for another run of ``total`` iterations from the data's start (no new
+    initialiser compile)."""
+    setup.train_pipe.restore({"epoch": 0, "step": 0})
+    return setup._replace(total_iterations=total)
+
+
+def _copy_run(resume_runs, tmp_path) -> Path:
+    workdir = tmp_path / "run"
+    shutil.copytree(resume_runs["full_dir"] / "checkpoints", workdir / "checkpoints")
+    return workdir
+
+
+def _truncate_step(step_dir: Path) -> None:
+    for path in (step_dir / "state").rglob("*"):
+        if path.is_file():
+            os.truncate(path, path.stat().st_size // 2)
+
+
+def test_a_corrupt_newest_step_is_retrained_replaced_and_never_outlives_a_good_one(
+        resume_runs, data_root, setup, tmp_path, caplog):
+    workdir = _copy_run(resume_runs, tmp_path)
+    folder = workdir / "checkpoints"
+    _truncate_step(folder / str(STEPS_FULL))
+    # eval.py --checkpoint DIR / train.py --init-from DIR: the newest readable step
+    template = {"params": setup.state.params, "batch_stats": setup.state.batch_stats}
+    loaded = weights.load_variables(folder, template=template)
+    for a, b in zip(jax.tree.leaves(loaded["params"]),
+                    jax.tree.leaves(resume_runs["cut"]["state"].params)):
+        np.testing.assert_array_equal(a, b)
+    with caplog.at_level(logging.WARNING, logger="ctmvs_jax.training"):
+        resumed = T.train_and_evaluate(make_config(data_root, max_steps=STEPS_FULL,
+                                                   keep_checkpoints=1),
+                                       workdir, resume=True, progress=False,
+                                       setup=_reused(setup, STEPS_FULL))
+    assert f"moved to {folder / f'corrupt-{STEPS_FULL}'}" in caplog.text
+    checkpoints = T.Checkpoints(folder, keep=1)
+    # the retrained step replaced the corrupt one; retention (keep 1) dropped the older good one
+    assert checkpoints.steps() == [STEPS_FULL]
+    state, meta, step = checkpoints.restore(setup.state)
+    checkpoints.close()
+    assert step == STEPS_FULL and meta["iteration"] == STEPS_FULL
+    for a, b, c in zip(jax.tree.leaves(state.params), jax.tree.leaves(resumed["state"].params),
+                       jax.tree.leaves(resume_runs["full"]["state"].params)):
+        np.testing.assert_array_equal(a, c)
+        np.testing.assert_array_equal(b, c)
+
+
+def test_sigterm_saves_the_current_step_and_the_run_resumes_exactly(resume_runs, data_root,
+                                                                   setup, tmp_path):
+    workdir = tmp_path / "preempted"
+
+    def preempt(iteration):
+        if iteration == 2:
+            signal.raise_signal(signal.SIGTERM)
+
+    before = signal.getsignal(signal.SIGTERM)
+    stopped = T.train_and_evaluate(make_config(data_root, max_steps=STEPS_FULL), workdir,
+                                   progress=False, on_step=preempt,
+                                   setup=_reused(setup, STEPS_FULL))
+    assert signal.getsignal(signal.SIGTERM) == before
+    assert stopped["interrupted"] == signal.SIGTERM and stopped["iteration"] == 2
+    checkpoints = T.Checkpoints(workdir / "checkpoints")
+    assert checkpoints.steps() == [2]
+    checkpoints.close()
+    resumed = T.train_and_evaluate(make_config(data_root, max_steps=STEPS_FULL), workdir,
+                                   resume=True, progress=False, setup=_reused(setup, STEPS_FULL))
+    assert resumed["iteration"] == STEPS_FULL and resumed["interrupted"] is None
+    for a, b in zip(jax.tree.leaves(resumed["state"]),
+                    jax.tree.leaves(resume_runs["full"]["state"])):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_the_cli_reports_a_stop_in_one_line(monkeypatch, capsys, tmp_path):
+    from ctmvs_jax import training
+    from ctmvs_jax.cli import train as train_cli
+
+    monkeypatch.setattr(training, "setup_training", lambda config: None)
+    monkeypatch.setattr(training, "train_and_evaluate", lambda *a, **k: {
+        "interrupted": signal.SIGTERM, "iteration": 7})
+    code = train_cli.main(["--preset", "synthetic", "--workdir", str(tmp_path), "--no-progress"])
+    assert code == 128 + signal.SIGTERM
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == (f"train.py: stopped by SIGTERM at iteration 7; checkpoint saved in "
+                       f"{tmp_path / 'checkpoints'}; continue with --resume")
+
+
+def test_an_unwritable_run_folder_is_refused_before_compiling(monkeypatch, capsys, tmp_path):
+    from ctmvs_jax import training
+    from ctmvs_jax.cli import train as train_cli
+
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    monkeypatch.setattr(training, "setup_training",
+                        lambda config: pytest.fail("set up (compiled) before checking the folder"))
+    code = train_cli.main(["--preset", "synthetic", "--workdir", str(blocker / "run"),
+                           "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    assert f"run folder {(blocker / 'run').resolve()} is not writable" in err[0]
+
+
+def test_a_failed_background_save_stops_the_run_at_the_next_step(data_root, setup, tmp_path,
+                                                                  monkeypatch):
+    import orbax.checkpoint as ocp
+
+    saved = []
+    original = ocp.CheckpointManager.save
+
+    def save(self, step, *args, **kwargs):
+        result = original(self, step, *args, **kwargs)
+        saved.append(step)
+        return result
+
+    def check_for_errors(self):  # what orbax raises once the save thread has failed
+        if saved:
+            raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(ocp.CheckpointManager, "save", save)
+    monkeypatch.setattr(ocp.CheckpointManager, "check_for_errors", check_for_errors)
+    steps_run = []
+    with pytest.raises(T.RunError, match=r"saving a checkpoint under .* failed \(OSError: "
+                                         r"\[Errno 28\] No space left on device\)"):
+        T.train_and_evaluate(make_config(data_root, max_steps=STEPS_FULL, checkpoint_every=1),
+                             tmp_path / "full_disk", progress=False, on_step=steps_run.append,
+                             setup=_reused(setup, STEPS_FULL))
+    assert saved == [1] and steps_run == [1]  # stopped at the step after the failed save
+
+
+def test_resume_refuses_changed_settings_naming_them(resume_runs, data_root, setup, tmp_path):
+    workdir = _copy_run(resume_runs, tmp_path)
+    config = make_config(data_root, max_steps=STEPS_FULL)
+    changed = dataclasses.replace(
+        config, optim=dataclasses.replace(config.optim, lr=5e-4),
+        model=dataclasses.replace(config.model, attention_heads=4),
+        train=dataclasses.replace(config.train, epochs=9))  # the loop's length may change
+    with pytest.raises(T.ConfigChangedError) as err:
+        T.train_and_evaluate(changed, workdir, resume=True, progress=False, setup=setup)
+    message = str(err.value)
+    assert "model.attention_heads: 8 -> 4; optim.lr: 0.001 -> 0.0005." in message
+    assert "train.epochs" not in message and "--allow-config-change" in message
+    checkpoints = T.Checkpoints(workdir / "checkpoints")
+    assert checkpoints.steps() == [STEPS_CUT, STEPS_FULL]  # nothing touched
+    checkpoints.close()
+
+
+def test_config_differences_reads_older_stored_layouts():
+    config = make_config(Path("/data"))
+    stored = json.loads(json.dumps(dataclasses.asdict(config)))
+    assert T.config_differences(stored, config) == []
+    flat = dict(stored)  # a run stored before optim / loss had their own sections
+    flat["train"] = {**stored["train"], **stored["optim"], **stored["loss"], "rng_seed_unused": 0}
+    del flat["optim"], flat["loss"]
+    assert T.config_differences(flat, config) == []
+    faster = dataclasses.replace(config, optim=dataclasses.replace(config.optim, lr=2e-3),
+                                 data=dataclasses.replace(config.data, root="/moved"))
+    assert T.config_differences(flat, faster) == ["optim.lr: 0.001 -> 0.002"]
+
+
+def test_a_checkpoint_with_the_old_rng_key_still_resumes(setup, tmp_path):
+    state = jax.device_get(setup.state)
+    legacy = {f.name: getattr(state, f.name) for f in dataclasses.fields(state)}
+    legacy["rng"] = np.asarray(jax.random.key_data(jax.random.PRNGKey(0)))
+    checkpoints = T.Checkpoints(tmp_path)
+    checkpoints.save(5, legacy, {"data": {"epoch": 0, "step": 5}})
+    checkpoints.wait()
+    restored, meta, step = checkpoints.restore(setup.state)
+    checkpoints.close()
+    assert step == 5 and isinstance(restored, T.TrainState)
+    for a, b in zip(jax.tree.leaves(restored), jax.tree.leaves(state)):
+        np.testing.assert_array_equal(a, b)

@@ -33,13 +33,15 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from conftest import SHARED_DIR, fixture_model_config  # noqa: E402
+from conftest import SHARED_DIR, fixture_model_config, require_file  # noqa: E402
 
 from ctmvs_jax import convert  # noqa: E402
 from ctmvs_jax import train as T  # noqa: E402
-from ctmvs_jax.config import TrainConfig  # noqa: E402
+from ctmvs_jax.config import OptimConfig  # noqa: E402
+from ctmvs_jax.weights import variables_from_state_dict  # noqa: E402
+from ctmvs_jax.data.samples import STAGES  # noqa: E402
 from ctmvs_jax.geometry import base_depth_interval, refined_depth_hypotheses  # noqa: E402
-from ctmvs_jax.losses import STAGE_NAMES, LossWeights, nearest_hypothesis_index  # noqa: E402
+from ctmvs_jax.losses import LossWeights, nearest_hypothesis_index  # noqa: E402
 from ctmvs_jax.model import CTMVSNet  # noqa: E402
 
 FIXTURE = Path(os.environ.get("CTMVS_TRAIN_FIXTURE",
@@ -79,14 +81,6 @@ def gradient_tolerance(meta, key: str, reference: np.ndarray) -> tuple[float, st
         if group > tolerance:
             tolerance, rule = group, "group rtol"
     return float(tolerance), rule
-
-
-def _require(path: Path, what: str, variable: str) -> None:
-    if not path.is_file():
-        message = f"{what} not found: {path} (set {variable})"
-        if os.environ.get("CI"):
-            pytest.fail(message)
-        pytest.skip(message)
 
 
 def _base_fixture(meta) -> Path:
@@ -146,20 +140,20 @@ def load_parity():
     config = fixture_model_config(meta)
     model = CTMVSNet(config)
     images = data["inputs/imgs"]
-    proj = {s: data[f"inputs/proj_matrices/{s}"] for s in STAGE_NAMES}
+    proj = {s: data[f"inputs/proj_matrices/{s}"] for s in STAGES}
     depth_values = data["inputs/depth_values"]
     shapes = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), images, proj, depth_values))
-    variables = convert.torch_to_flax(state_dict, shapes)
+    variables = variables_from_state_dict(state_dict, shapes)
     frozen = T.unused_parameters(model, variables, images, proj, depth_values)
-    train_config = TrainConfig()  # the official recipe: lr 1e-3, warm-up from 1/3, wd 1e-4
+    train_config = OptimConfig()  # the official recipe: lr 1e-3, warm-up from 1/3, wd 1e-4
     tx = T.make_optimizer(train_config, STEPS_PER_EPOCH, frozen)
     state = T.create_train_state(variables, tx)
     batch = {
         "images": images, "proj_matrices": proj, "depth_values": depth_values,
-        "depth": {s: data[f"scene/gt_depth_ref/{s}"] for s in STAGE_NAMES},
-        "mask": {s: data[f"loss/mask/{s}"] for s in STAGE_NAMES},
-        "teacher_hypotheses": {s: data[f"outputs/{s}/depth_values"] for s in STAGE_NAMES[1:]},
-        "teacher_target_index": {s: data[f"loss/{s}/gt_index"] for s in STAGE_NAMES},
+        "depth": {s: data[f"scene/gt_depth_ref/{s}"] for s in STAGES},
+        "mask": {s: data[f"loss/mask/{s}"] for s in STAGES},
+        "teacher_hypotheses": {s: data[f"outputs/{s}/depth_values"] for s in STAGES[1:]},
+        "teacher_target_index": {s: data[f"loss/{s}/gt_index"] for s in STAGES},
     }
     weights = LossWeights(ce_weight=meta["loss"]["lam1"], fm_weight=0.0,
                           stage_weights=tuple(meta["loss"]["dlossw"]))
@@ -187,7 +181,7 @@ def load_parity():
     param_shapes = {"params": shapes["params"]}
     for key in convert.official_name_map(param_shapes):  # no-gradient parameters: zeros
         full_reference.setdefault(key, np.zeros_like(state_dict[key]))
-    reference_tree = convert.torch_to_flax(full_reference, param_shapes)["params"]
+    reference_tree = variables_from_state_dict(full_reference, param_shapes)["params"]
     updates, _ = jax.jit(tx.update)(reference_tree, state.opt_state, state.params)
     isolated = jax.device_get(jax.tree.map(lambda p, u: p + u, state.params, updates))
 
@@ -203,11 +197,12 @@ def load_parity():
 
 @pytest.fixture(scope="module")
 def parity():
-    _require(FIXTURE, "train parity fixture", "CTMVS_TRAIN_FIXTURE")
-    _require(FIXTURE.with_suffix(".json"), "train parity fixture description", "CTMVS_TRAIN_FIXTURE")
+    require_file(FIXTURE, "train parity fixture", "CTMVS_TRAIN_FIXTURE")
+    require_file(FIXTURE.with_suffix(".json"), "train parity fixture description",
+                 "CTMVS_TRAIN_FIXTURE")
     meta = json.loads(FIXTURE.with_suffix(".json").read_text())
-    _require(_base_fixture(meta), "the train fixture's base fixture (weights)",
-             "CTMVS_TRAIN_BASE_FIXTURE")
+    require_file(_base_fixture(meta), "the train fixture's base fixture (weights)",
+                 "CTMVS_TRAIN_BASE_FIXTURE")
     return load_parity()
 
 
@@ -221,7 +216,7 @@ def _nchw(x):
 def compare_outputs(p) -> dict:
     advice = p["meta"]["tolerance_advice"]
     out = {}
-    for stage in STAGE_NAMES:
+    for stage in STAGES:
         atol = advice["outputs_atol"][stage]
         ours = dict(p["outputs"][stage])
         ours["feature_ori"], ours["feature_amt"] = _nchw(ours["feature_ori"]), _nchw(ours["feature_amt"])
@@ -238,7 +233,7 @@ def compare_outputs(p) -> dict:
 def compare_losses(p) -> dict:
     atol = p["meta"]["tolerance_advice"]["loss_atol"]
     out = {f"{s}/ce": (abs(float(p["terms"][f"{s}/ce"]) - float(p["data"][f"loss/{s}/ce"])), atol[s])
-           for s in STAGE_NAMES}
+           for s in STAGES}
     out["total"] = (abs(float(p["terms"]["total"]) - float(p["data"]["loss/total"])), atol["total"])
     return out
 
@@ -368,7 +363,7 @@ def test_train_mode_outputs(parity):
 
 def test_ce_targets_and_losses(parity):
     data, advice = parity["data"], parity["meta"]["tolerance_advice"]
-    for stage in STAGE_NAMES:
+    for stage in STAGES:
         ours = np.asarray(nearest_hypothesis_index(
             parity["outputs"][stage]["depth_values"], data[f"scene/gt_depth_ref/{stage}"]))
         clear = (data[f"diag/{stage}/gt_bin_margin"]
@@ -401,7 +396,7 @@ def test_free_running_cascade_builds_the_fixture_hypotheses(parity):
     interval = base_depth_interval(jnp.asarray(data["inputs/depth_values"]))
     height, width = data["inputs/imgs"].shape[-2:]
     for stage in (1, 2):
-        prev, name = STAGE_NAMES[stage - 1], STAGE_NAMES[stage]
+        prev, name = STAGES[stage - 1], STAGES[stage]
         depth = np.asarray(parity["outputs"][prev]["depth"])
         if np.abs(depth - data[f"outputs/{prev}/depth"]).max() > advice[prev]["depth"]:
             pytest.skip(f"{prev} picked another bin at a near-tie pixel; the teacher-forced "

@@ -13,15 +13,15 @@ of that data set does (``few_views``): ``"pad"`` repeats its first source view (
 ``general_eval``), ``"skip"`` drops the reference view (``bld_train``), ``"shrink"`` uses the
 views there are (TransMVSNet's ``tnt_eval``). A view with no source view at all is dropped. Each
 dataset logs one warning summarising what it did.
+
+:meth:`MVSDataset.validate` checks every input file the samples read, to stop before compiling.
 """
 
 from __future__ import annotations
 
-import logging
 import os
-from collections import Counter
 from pathlib import Path
-from typing import Literal, Mapping, NamedTuple, Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 from PIL import Image
@@ -29,127 +29,20 @@ from PIL import Image
 from ..config import DataConfig
 from . import io
 from .io import Camera, MVSFormatError
+from .scene import DTU_NUM_LIGHTS
+from .loader_base import (FewViews, Meta, MVSDataset, check_image_size, intrinsic_quarter,
+                          positive_field)
 from .samples import (STAGES, depth_hypotheses, nearest_pyramid, prepare_dtu_hr, resize_to,
                       scale_mvs_input, stack_pyramids, stage_proj_matrices)
 
-logger = logging.getLogger(__name__)
-
-FewViews = Literal["pad", "skip", "shrink"]
-DTU_NUM_LIGHTS = 7
-
-__all__ = ["Meta", "MVSDataset", "DTUTrainDataset", "MVSEvalDataset", "TanksAndTemplesDataset",
-           "BlendedMVSDataset", "build_dataset", "DATASETS"]
-
-
-class Meta(NamedTuple):
-    """One sample: a scan, a lighting condition (DTU training only) and the view ids."""
-
-    scan: str
-    light: int | None
-    view_ids: tuple[int, ...]
-
-
-def _intrinsic_quarter(k: np.ndarray) -> np.ndarray:
-    k = np.array(k, dtype=np.float32, copy=True)
-    k[:2, :] /= 4.0
-    return k
+__all__ = ["FewViews", "Meta", "MVSDataset", "DTUTrainDataset", "MVSEvalDataset",
+           "TanksAndTemplesDataset", "BlendedMVSDataset", "build_dataset", "DATASETS"]
 
 
 def _check_multiple_of_32(height: int, width: int, what: str) -> None:
     if height % 32 or width % 32:
         raise ValueError(f"{what}: expected height and width multiples of 32 (the 3D U-Net's "
                          f"three stride-2 levels at 1/4 scale), got {height}x{width}")
-
-
-class MVSDataset:
-    """Common machinery: view selection from ``pair.txt`` files, camera caching, ``len``/``getitem``.
-
-    Subclasses set ``self.metas`` via :meth:`_add_views` and implement :meth:`_load`.
-    """
-
-    #: what the official loader of this data set does with short source lists
-    few_views_default: FewViews = "pad"
-
-    def __init__(self, config: DataConfig, split: str, num_views: int | None = None,
-                 num_depth: int | None = None, few_views: FewViews | None = None):
-        self.config = config
-        self.split = split
-        self.num_views = int(num_views if num_views is not None else config.num_views)
-        self.num_depth = int(num_depth if num_depth is not None else config.num_depth)
-        self.few_views = few_views or self.few_views_default
-        if self.num_views < 2:
-            raise ValueError(f"{type(self).__name__}: expected num_views >= 2 (a reference and at "
-                             f"least one source view), got {self.num_views}")
-        if self.few_views not in ("pad", "skip", "shrink"):
-            raise ValueError(f"{type(self).__name__}: few_views must be 'pad', 'skip' or 'shrink', "
-                             f"got {self.few_views!r}")
-        self.root = Path(config.root)
-        self.metas: list[Meta] = []
-        self._short: Counter = Counter()
-        self._empty: Counter = Counter()
-        self._cams: dict[Path, Camera] = {}
-
-    # -- building the sample list ------------------------------------------------------------
-    def _add_views(self, scan: str, pairs: list[io.Pair], lights: Sequence[int | None] = (None,)) -> None:
-        need = self.num_views - 1
-        for ref, srcs, _ in pairs:
-            if not srcs:
-                self._empty[scan] += 1
-                continue
-            if len(srcs) < need:
-                self._short[scan] += 1
-                if self.few_views == "skip":
-                    continue
-                if self.few_views == "pad":
-                    srcs = list(srcs) + [srcs[0]] * (need - len(srcs))
-            views = (ref, *srcs[:need])
-            self.metas.extend(Meta(scan, light, views) for light in lights)
-
-    def _report(self) -> None:
-        """Say once what happened to short source lists."""
-        name = type(self).__name__
-        if self._short:
-            action = {"pad": "padded by repeating the first source view (as general_eval)",
-                      "skip": "skipped (as the official bld_train loader)",
-                      "shrink": "given fewer views (as tnt_eval)"}[self.few_views]
-            detail = ", ".join(f"{scan}: {n}" for scan, n in sorted(self._short.items()))
-            logger.warning("%s(%s): %d reference views have fewer than num_views-1=%d source views "
-                           "and were %s [%s]", name, self.split, sum(self._short.values()),
-                           self.num_views - 1, action, detail)
-        if self._empty:
-            logger.warning("%s(%s): dropped %d reference views without any source view [%s]", name,
-                           self.split, sum(self._empty.values()),
-                           ", ".join(f"{s}: {n}" for s, n in sorted(self._empty.items())))
-        if not self.metas:
-            raise ValueError(f"{name}({self.split}) under {self.root.resolve()}: no samples (every "
-                             f"reference view lacks source views, or the scan list is empty)")
-
-    def _camera(self, path: Path) -> Camera:
-        cam = self._cams.get(path)
-        if cam is None:
-            cam = self._cams[path] = io.read_cam(path)
-        return cam
-
-    def _scan_list(self, list_file: str | None, packaged: tuple[str, str] | None,
-                   fallback: Path | None = None) -> list[str]:
-        if list_file:
-            return io.read_list(list_file)
-        if fallback is not None:
-            return io.read_list(fallback)
-        return io.read_list(io.packaged_list(*packaged))
-
-    # -- access --------------------------------------------------------------------------------
-    def __len__(self) -> int:
-        return len(self.metas)
-
-    def __getitem__(self, index: int) -> dict:
-        if not -len(self.metas) <= index < len(self.metas):
-            raise IndexError(f"{type(self).__name__}: index {index} out of range for "
-                             f"{len(self.metas)} samples")
-        return self._load(self.metas[index])
-
-    def _load(self, meta: Meta) -> dict:  # pragma: no cover - abstract
-        raise NotImplementedError
 
 
 # ----------------------------------------------------------------------------------------------
@@ -189,7 +82,9 @@ class DTUTrainDataset(MVSDataset):
         if split not in ("train", "val"):
             raise ValueError(f"DTUTrainDataset: split must be 'train' or 'val', got {split!r}")
         super().__init__(config, split, num_views, num_depth, few_views)
-        self.interval_scale = float(interval_scale if interval_scale is not None else config.interval_scale)
+        self.interval_scale = positive_field(float(interval_scale if interval_scale is not None
+                                              else config.interval_scale), "interval_scale",
+                                        "DTUTrainDataset")
         self.height, self.width = config.height, config.width
         _check_multiple_of_32(self.height, self.width, "DTUTrainDataset")
         list_file = config.train_list if split == "train" else config.val_list
@@ -214,26 +109,36 @@ class DTUTrainDataset(MVSDataset):
             raise MVSFormatError(path, None, f"{err} (expected DTU's 1600x1200 Depths_raw or a "
                                              f"map at least twice the image size)") from None
 
+    def _paths(self, scan: str, light: int | None, vid: int) -> tuple[Path, Path, Path, Path]:
+        """(image, cam, depth map, mask) of one view."""
+        raw = self.root / "Depths_raw" / scan
+        return (self.root / "Rectified" / f"{scan}_train" / f"rect_{vid + 1:03d}_{light}_r5000.png",
+                self.root / "Cameras" / "train" / f"{vid:08d}_cam.txt",
+                raw / f"depth_map_{vid:04d}.pfm", raw / f"depth_visual_{vid:04d}.png")
+
+    def _check_view(self, scan: str, light: int | None, vid: int) -> None:
+        img_path, cam_path, depth_path, mask_path = self._paths(scan, light, vid)
+        check_image_size(img_path, io.check_image(img_path), (self.height, self.width),
+                    "image (DataConfig.height x width)")
+        self._camera(cam_path)
+        io.pfm_shape(depth_path)
+        io.check_image(mask_path, "mask image")
+
     def _load(self, meta: Meta) -> dict:
         scan, light, view_ids = meta
-        root = self.root
         images, extr, intr, depths, masks = [], [], [], [], []
         depth_values = None
         for i, vid in enumerate(view_ids):
-            img_path = root / "Rectified" / f"{scan}_train" / f"rect_{vid + 1:03d}_{light}_r5000.png"
+            img_path, cam_path, depth_path, mask_path = self._paths(scan, light, vid)
             img = io.read_image(img_path)
-            if img.shape[:2] != (self.height, self.width):
-                raise MVSFormatError(img_path, None, f"expected a {self.height}x{self.width} image "
-                                                     f"(DataConfig.height x width), got "
-                                                     f"{img.shape[0]}x{img.shape[1]}")
-            cam = self._camera(root / "Cameras" / "train" / f"{vid:08d}_cam.txt")
+            check_image_size(img_path, img.shape, (self.height, self.width),
+                        "image (DataConfig.height x width)")
+            cam = self._camera(cam_path)
             images.append(img)
             extr.append(cam.extrinsic)
             intr.append(cam.intrinsic)  # already at 1/4 of the 640x512 images
-            raw = root / "Depths_raw" / scan
-            depths.append(self._prepared(raw / f"depth_map_{vid:04d}.pfm", lambda p: io.read_pfm(p, contiguous=False)[0]))
-            masks.append(self._prepared(raw / f"depth_visual_{vid:04d}.png",
-                                        lambda p: io.read_mask(p).view(np.uint8)))
+            depths.append(self._prepared(depth_path, lambda p: io.read_pfm(p, contiguous=False)[0]))
+            masks.append(self._prepared(mask_path, lambda p: io.read_mask(p).view(np.uint8)))
             if i == 0:
                 interval = cam.depth_interval * self.interval_scale
                 depth_values = depth_hypotheses(cam.depth_min, interval, self.num_depth)
@@ -298,7 +203,10 @@ class MVSEvalDataset(MVSDataset):
             self.root = Path(root)
         scale = interval_scale if interval_scale is not None else config.interval_scale
         # One float for every scan, or general_eval's per-scan dict.
-        self.interval_scale = dict(scale) if isinstance(scale, Mapping) else float(scale)
+        name = type(self).__name__
+        self.interval_scale = ({k: positive_field(float(v), f"interval_scale[{k!r}]", name)
+                                for k, v in scale.items()} if isinstance(scale, Mapping)
+                               else positive_field(float(scale), "interval_scale", name))
         self.max_h = int(max_h if max_h is not None else config.max_h)
         self.max_w = int(max_w if max_w is not None else config.max_w)
         self.fix_res = fix_res
@@ -331,6 +239,20 @@ class MVSEvalDataset(MVSDataset):
             scale = scale[scan]
         return cam.depth_min, interval * scale
 
+    def _reference_sweep(self, scan: str, vid: int) -> tuple[float, float]:
+        """:meth:`_sweep` of view ``vid``'s cam, which must give a positive interval."""
+        cam = self._camera(path := self._cam_path(scan, vid))
+        depth_min, interval = self._sweep(scan, cam)
+        if not (np.isfinite(interval) and interval > 0):
+            raise MVSFormatError(path, None, f"expected a depth sweep with a positive interval, got "
+                                             f"{interval:g} from the depth line {cam.depth_fields} "
+                                             f"({type(self).__name__}, num_depth={self.num_depth})")
+        return depth_min, interval
+
+    def _check_view(self, scan: str, light: int | None, vid: int) -> None:
+        io.check_image(self._image_path(scan, vid))
+        self._reference_sweep(scan, vid)
+
     def _target_size(self, scan: str, ref_size: tuple[int, int]) -> tuple[int, int]:
         if not self.fix_res:
             return ref_size
@@ -353,9 +275,9 @@ class MVSEvalDataset(MVSDataset):
             cam = self._camera(self._cam_path(scan, vid))
             if i == 0:
                 image_size = img.shape[:2]
-                depth_min, interval = self._sweep(scan, cam)
+                depth_min, interval = self._reference_sweep(scan, vid)
                 depth_values = depth_hypotheses(depth_min, interval, self.num_depth, half_open_end=True)
-            img, k = scale_mvs_input(img, _intrinsic_quarter(cam.intrinsic), self.max_w, self.max_h)
+            img, k = scale_mvs_input(img, intrinsic_quarter(cam.intrinsic), self.max_w, self.max_h)
             if i == 0:
                 target = self._target_size(scan, img.shape[:2])
             img, k = resize_to(img, k, *target)
@@ -381,12 +303,20 @@ class TanksAndTemplesDataset(MVSEvalDataset):
 
     ``config.root`` may also be the split folder itself. Defaults follow the official T&T script:
     10 views, interval scale 1.0 (the preset), the whole input resolution (bounded by
-    ``max_h x max_w``: 1088 x 1920 in the ``tnt`` preset, so 1920x1080 frames become 1920x1056),
+    ``max_h x max_w``: 1088 x 2048 in the ``tnt`` preset, so 1920x1080 frames become 1920x1056
+    and the 2048x1080 scenes 2048x1056, as the official ``tnt_eval.py``'s per-scene sizes),
     one size per scene (``fix_res=True``), and short source lists shrink the sample
     (``"shrink"``). Each reference view's sweep comes from its own cam: with
     ``config.tnt_cams == "cams_1"`` the depth line is TransMVSNet's ``depth_min depth_max``
     (2 fields; 4 fields: the 4th is the max), ``interval = (max - min) / D``; with ``"cams"`` the
-    general rule of :class:`MVSEvalDataset`.
+    general rule of :class:`MVSEvalDataset`. The ``tnt`` preset reads ``cams_1``, as the official
+    script (which hard-codes it).
+
+    Known differences from the official ``tnt_eval.py``, both bugs there and not copied: its
+    sweep ``np.arange(min, max, interval)`` is not half-open-consistent (it can yield D + 1 or D - 1
+    planes from float rounding; here always D, :func:`~ctmvs_jax.data.samples.depth_hypotheses`),
+    and a reference view with fewer sources than ``nviews`` shrinks ``nviews`` permanently for
+    every later sample (here each sample shrinks on its own).
     """
 
     few_views_default: FewViews = "shrink"
@@ -470,32 +400,37 @@ class BlendedMVSDataset(MVSDataset):
                                              f"(got {len(cam.depth_fields)} fields)")
         return cam.depth_min, (cam.depth_max - cam.depth_min) / self.num_depth
 
+    def _paths(self, scan: str, vid: int) -> tuple[Path, Path, Path]:
+        """(image, cam, depth map) of one view."""
+        base = self.root / scan
+        return (base / "blended_images" / f"{vid:08d}.jpg", base / "cams" / f"{vid:08d}_cam.txt",
+                base / "rendered_depth_maps" / f"{vid:08d}.pfm")
+
+    def _check_view(self, scan: str, light: int | None, vid: int) -> None:
+        img_path, cam_path, depth_path = self._paths(scan, vid)
+        size = (self.height, self.width)
+        check_image_size(img_path, io.check_image(img_path), size, "image (DataConfig.height x width)")
+        self._sweep(cam_path, self._camera(cam_path))
+        check_image_size(depth_path, io.pfm_shape(depth_path), size, "depth map (the image's size)")
+
     def _load(self, meta: Meta) -> dict:
         scan, _, view_ids = meta
-        base = self.root / scan
         images, extr, intr, depths, masks = [], [], [], [], []
         depth_values = None
         for i, vid in enumerate(view_ids):
-            img_path = base / "blended_images" / f"{vid:08d}.jpg"
+            img_path, cam_path, depth_path = self._paths(scan, vid)
             img = io.read_image(img_path)
-            if img.shape[:2] != (self.height, self.width):
-                raise MVSFormatError(img_path, None, f"expected a {self.height}x{self.width} image "
-                                                     f"(DataConfig.height x width), got "
-                                                     f"{img.shape[0]}x{img.shape[1]}")
-            cam_path = base / "cams" / f"{vid:08d}_cam.txt"
+            check_image_size(img_path, img.shape, (self.height, self.width),
+                        "image (DataConfig.height x width)")
             cam = self._camera(cam_path)
             depth_min, interval = self._sweep(cam_path, cam)
-            depth_path = base / "rendered_depth_maps" / f"{vid:08d}.pfm"
             depth = io.read_pfm(depth_path)[0]
-            if depth.shape != img.shape[:2]:
-                raise MVSFormatError(depth_path, None, f"expected a {img.shape[0]}x{img.shape[1]} "
-                                                       f"depth map (the image's size), got "
-                                                       f"{depth.shape[0]}x{depth.shape[1]}")
+            check_image_size(depth_path, depth.shape, img.shape[:2], "depth map (the image's size)")
             depth_end = interval * (self.num_depth - 1) + depth_min
             mask = ((depth >= depth_min) & (depth <= depth_end)).astype(np.float32)
             images.append(img)
             extr.append(cam.extrinsic)
-            intr.append(_intrinsic_quarter(cam.intrinsic))
+            intr.append(intrinsic_quarter(cam.intrinsic))
             depths.append(nearest_pyramid(depth))
             masks.append(nearest_pyramid(mask))
             if i == 0:
@@ -513,6 +448,7 @@ DATASETS = {
     "general": "MVSEvalDataset",
     "blendedmvs": "BlendedMVSDataset (train/val)",
     "tnt": "TanksAndTemplesDataset",
+    "synthetic": "SyntheticStream (train/val: a fresh rendered scene per sample, no files)",
 }
 
 
@@ -527,11 +463,16 @@ def build_dataset(config: DataConfig, split: str = "train", **kwargs) -> MVSData
     if split not in ("train", "val", "test"):
         raise ValueError(f"build_dataset: split must be 'train', 'val' or 'test', got {split!r}")
     kind = config.dataset
+    if kind == "synthetic" and split in ("train", "val"):
+        from .stream import SyntheticStream
+        return SyntheticStream(config.num_views, config.height, config.width, split,
+                               config.stream_length if split == "train" else config.stream_val_length,
+                               num_depth=config.num_depth)
     if kind == "dtu":
         if split == "test":
             return MVSEvalDataset(config, "test", **kwargs)
         return DTUTrainDataset(config, split, **kwargs)
-    if kind in ("dtu_eval", "general"):
+    if kind in ("dtu_eval", "general") or kind == "synthetic":  # synthetic test: DTU-eval files
         return MVSEvalDataset(config, split, **kwargs)
     if kind == "blendedmvs":
         return BlendedMVSDataset(config, "val" if split == "test" else split, **kwargs)

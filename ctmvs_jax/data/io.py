@@ -21,10 +21,16 @@
   The official loaders read the lines by position (1-4 extrinsic, 7-9 intrinsic, 11 depth); this
   reader finds the two headers, so trailing blanks, CRLF endings or a missing blank line are
   accepted, and anything else raises :class:`MVSFormatError` with the file, line and expectation.
+  The values are checked too (:func:`read_cam`): all finite, and the rules of
+  :mod:`ctmvs_jax.data.camera_values` (``R`` a rotation within ``ROTATION_TOLERANCE`` = 1e-3,
+  ``K`` invertible with positive focal lengths, a usable depth sweep).
 - **pair.txt**: the number of views, then per view a line with the reference id and a line
-  ``M src_1 score_1 ... src_M score_M``.
+  ``M src_1 score_1 ... src_M score_M`` (a view may not be its own source).
 - **Images** (``.png``/``.jpg``) as float32 RGB in [0, 1]; **masks** (DTU ``depth_visual_*.png``)
-  as ``value > 10`` (the official threshold on the 8-bit grey value).
+  as ``value > 10`` (the official threshold on the 8-bit grey value). A JPEG must end with its
+  EOI marker and a PNG with its IEND chunk (a truncated file is an error, not a partly grey
+  image); :func:`check_image` also decodes the whole stream strictly with PIL, which catches
+  corrupt data inside it (OpenCV only prints libjpeg's warning and returns the image).
 - **Scan lists**: one name per line.
 
 All arrays are numpy; matrices and images are float32.
@@ -37,11 +43,15 @@ import os
 import re
 from dataclasses import dataclass
 from importlib import resources
+from io import BytesIO
 from pathlib import Path
 from typing import Sequence, Union
 
 import cv2
 import numpy as np
+from PIL import Image
+
+from .camera_values import ROTATION_TOLERANCE, intrinsic_problem, rotation_problem, sweep_problem
 
 PathLike = Union[str, os.PathLike]
 
@@ -51,7 +61,8 @@ MASK_THRESHOLD = 10
 __all__ = [
     "MVSFormatError", "Camera", "read_pfm", "write_pfm", "read_cam", "write_cam", "read_pair",
     "write_pair", "read_image", "write_image", "read_mask", "write_mask", "read_list",
-    "write_list", "packaged_list", "require_file", "MASK_THRESHOLD",
+    "write_list", "packaged_list", "require_file", "check_image", "pfm_shape", "MASK_THRESHOLD",
+    "ROTATION_TOLERANCE",
 ]
 
 
@@ -77,6 +88,51 @@ def require_file(path: PathLike, what: str = "file") -> Path:
 # PFM
 # ----------------------------------------------------------------------------------------------
 
+def _read_pfm_header(f, path: Path) -> tuple[int, int, int, float]:
+    """Parse the three header lines of an open PFM file: ``(width, height, channels, scale)``.
+
+    Checks that the file holds the ``width * height * channels`` float32 values the header
+    claims before anything is allocated for them.
+    """
+    header = f.readline().rstrip(b"\r\n").strip()
+    if header == b"PF":
+        channels = 3
+    elif header == b"Pf":
+        channels = 1
+    else:
+        raise MVSFormatError(path, 1, f"expected PFM header 'PF' or 'Pf', got {header[:20]!r}")
+    dims = f.readline().decode("ascii", errors="replace")
+    match = re.match(r"^\s*(\d+)\s+(\d+)\s*$", dims)
+    if not match:
+        raise MVSFormatError(path, 2, f"expected '<width> <height>', got {dims.strip()!r}")
+    width, height = int(match.group(1)), int(match.group(2))
+    if width == 0 or height == 0:
+        raise MVSFormatError(path, 2, f"expected a positive width and height, got {width}x{height}")
+    scale_line = f.readline().decode("ascii", errors="replace").strip()
+    try:
+        scale = float(scale_line)
+    except ValueError:
+        raise MVSFormatError(path, 3, f"expected a float scale (negative = little-endian), "
+                                      f"got {scale_line!r}") from None
+    if scale == 0 or not np.isfinite(scale):
+        raise MVSFormatError(path, 3, f"expected a finite non-zero scale (its sign gives the byte "
+                                      f"order), got {scale_line!r}")
+    count = width * height * channels
+    available = (os.fstat(f.fileno()).st_size - f.tell()) // 4
+    if count > available:
+        raise MVSFormatError(path, 4, f"expected {count} float32 values ({width}x{height}x"
+                                      f"{channels}, as line 2 says), found {available}")
+    return width, height, channels, scale
+
+
+def pfm_shape(path: PathLike) -> tuple[int, ...]:
+    """Check a PFM's header against its size without reading the data: ``(H, W)`` or ``(H, W, 3)``."""
+    path = require_file(path, "PFM file")
+    with open(path, "rb") as f:
+        width, height, channels, _ = _read_pfm_header(f, path)
+    return (height, width, 3) if channels == 3 else (height, width)
+
+
 def read_pfm(path: PathLike, contiguous: bool = True) -> tuple[np.ndarray, float]:
     """Read a PFM file.
 
@@ -87,35 +143,15 @@ def read_pfm(path: PathLike, contiguous: bool = True) -> tuple[np.ndarray, float
     Returns:
       ``(data, scale)``: ``data`` float32 ``[H, W]`` (``Pf``) or ``[H, W, 3]`` (``PF``), top row
       first, in native byte order; ``scale`` the absolute value of the header scale.
+    Raises:
+      MVSFormatError naming the file and line for a bad header, or one that claims more values
+      than the file holds (checked before allocating).
     """
     path = require_file(path, "PFM file")
     with open(path, "rb") as f:
-        header = f.readline().rstrip(b"\r\n").strip()
-        if header == b"PF":
-            channels = 3
-        elif header == b"Pf":
-            channels = 1
-        else:
-            raise MVSFormatError(path, 1, f"expected PFM header 'PF' or 'Pf', got {header[:20]!r}")
-        dims = f.readline().decode("ascii", errors="replace")
-        match = re.match(r"^\s*(\d+)\s+(\d+)\s*$", dims)
-        if not match:
-            raise MVSFormatError(path, 2, f"expected '<width> <height>', got {dims.strip()!r}")
-        width, height = int(match.group(1)), int(match.group(2))
-        scale_line = f.readline().decode("ascii", errors="replace").strip()
-        try:
-            scale = float(scale_line)
-        except ValueError:
-            raise MVSFormatError(path, 3, f"expected a float scale (negative = little-endian), "
-                                          f"got {scale_line!r}") from None
-        if scale == 0:
-            raise MVSFormatError(path, 3, "expected a non-zero scale (its sign gives the byte order)")
+        width, height, channels, scale = _read_pfm_header(f, path)
         endian = "<" if scale < 0 else ">"
-        count = width * height * channels
-        data = np.fromfile(f, dtype=endian + "f4", count=count)
-    if data.size < count:
-        raise MVSFormatError(path, 4, f"expected {count} float32 values ({width}x{height}x"
-                                      f"{channels}), found {data.size}")
+        data = np.fromfile(f, dtype=endian + "f4", count=width * height * channels)
     data = data.reshape((height, width, channels) if channels == 3 else (height, width))[::-1]
     if not contiguous and data.dtype.isnative:
         return data, abs(scale)
@@ -216,12 +252,22 @@ def _parse_floats(path, lineno: int, text: str, count: int | tuple[int, ...], wh
         raise MVSFormatError(path, lineno, f"expected numbers ({what}), got {text.strip()!r}") from None
 
 
-def read_cam(path: PathLike) -> Camera:
-    """Read an MVSNet ``cam.txt`` (see the module docstring for the layout).
+def read_cam(path: PathLike, *, require_sweep: bool = True) -> Camera:
+    """Read an MVSNet ``cam.txt`` (see the module docstring for the layout) and check its values.
 
     The depth line may have 2 (``depth_min interval``), 3 (``+ num_depth``) or 4
-    (``+ depth_max``) fields. Raises :class:`MVSFormatError` naming the file and line on any
-    deviation, ``FileNotFoundError`` with the full path if it does not exist.
+    (``+ depth_max``) fields. Every value must be finite, the extrinsic's rotation block
+    orthonormal (``max|R^T R - I| <= ROTATION_TOLERANCE``) with ``det R > 0``, and the intrinsic
+    invertible with positive focal lengths ``K[0, 0]``, ``K[1, 1]``.
+
+    Args:
+      require_sweep: the depth line must describe a depth sweep: ``DEPTH_INTERVAL > 0``,
+        ``DEPTH_NUM >= 1`` and ``DEPTH_MAX > DEPTH_MIN`` where given (what every data set's
+        input cams hold). False accepts any finite line, e.g. the ``0 0 0 0`` the official
+        ``test.py`` writes into its output cams.
+    Raises:
+      MVSFormatError naming the file, the line and the expectation on any deviation;
+      FileNotFoundError with the full path if the file does not exist.
     """
     path = require_file(path, "camera file")
     with open(path, "r", encoding="utf-8", errors="replace") as f:
@@ -240,25 +286,37 @@ def read_cam(path: PathLike) -> Camera:
             raise MVSFormatError(path, lineno, f"expected the '{name}' header, got {text.strip()!r}")
         pos += 1
 
-    def take_matrix(n: int, what: str) -> np.ndarray:
+    def take_matrix(n: int, what: str) -> tuple[np.ndarray, list[int]]:
         nonlocal pos
-        values = []
+        values, numbers = [], []
         for r in range(n):
             if pos >= len(rows):
                 raise MVSFormatError(path, len(lines) + 1, f"expected row {r} of the {what} "
                                                            f"({n} numbers), found the end of the file")
             lineno, text = rows[pos]
-            values.append(_parse_floats(path, lineno, text, n, f"row {r} of the {n}x{n} {what}"))
+            row = _parse_floats(path, lineno, text, n, f"row {r} of the {n}x{n} {what}")
+            if not np.all(np.isfinite(row)):
+                raise MVSFormatError(path, lineno, f"expected finite numbers in row {r} of the "
+                                                   f"{what}, got {text.strip()!r}")
+            values.append(row)
+            numbers.append(lineno)
             pos += 1
-        return np.array(values, dtype=np.float64)
+        return np.array(values, dtype=np.float64), numbers
 
     expect_header("extrinsic")
-    extrinsic = take_matrix(4, "extrinsic")
+    extrinsic, ext_lines = take_matrix(4, "extrinsic")
     if not np.allclose(extrinsic[3], [0, 0, 0, 1], atol=1e-6):
         raise MVSFormatError(path, rows[pos - 1][0], f"expected the extrinsic's last row to be "
                                                      f"'0 0 0 1', got {rows[pos - 1][1].strip()!r}")
+    problem = rotation_problem(extrinsic[:3, :3])
+    if problem:
+        raise MVSFormatError(path, ext_lines[0], f"{problem} (the extrinsic's 3x3 block, lines "
+                                                 f"{ext_lines[0]}-{ext_lines[2]})")
     expect_header("intrinsic")
-    intrinsic = take_matrix(3, "intrinsic")
+    intrinsic, int_lines = take_matrix(3, "intrinsic")
+    problem = intrinsic_problem(intrinsic)
+    if problem:
+        raise MVSFormatError(path, int_lines[problem[0]], problem[1])
     if pos >= len(rows):
         raise MVSFormatError(path, len(lines) + 1, "expected the depth line 'DEPTH_MIN "
                                                    "DEPTH_INTERVAL [DEPTH_NUM [DEPTH_MAX]]', "
@@ -270,13 +328,19 @@ def read_cam(path: PathLike) -> Camera:
         extra_no, extra = rows[pos + 1]
         raise MVSFormatError(path, extra_no, f"expected nothing after the depth line, got "
                                              f"{extra.strip()!r}")
+    if not np.all(np.isfinite(fields)):
+        raise MVSFormatError(path, lineno, f"expected finite numbers in the depth line, got "
+                                           f"{text.strip()!r}")
     num_depth = None
     if len(fields) >= 3:
-        # (0 is accepted: the official test.py writes "0.0 0.0 0.0 0.0" into its output cams.)
+        # (0 is accepted without require_sweep: the official test.py writes "0.0 0.0 0.0 0.0".)
         if fields[2] != int(fields[2]) or fields[2] < 0:
             raise MVSFormatError(path, lineno, f"expected DEPTH_NUM (3rd field) to be a "
                                                f"non-negative integer, got {fields[2]}")
         num_depth = int(fields[2])
+    problem = sweep_problem(fields) if require_sweep else None
+    if problem:
+        raise MVSFormatError(path, lineno, problem)
     return Camera(extrinsic=extrinsic, intrinsic=intrinsic, depth_min=fields[0],
                   depth_interval=fields[1], num_depth=num_depth,
                   depth_max=fields[3] if len(fields) == 4 else None)
@@ -321,7 +385,8 @@ Pair = tuple[int, list[int], list[float]]
 def read_pair(path: PathLike) -> list[Pair]:
     """Read a ``pair.txt``: ``[(ref_view, [src_views...], [scores...]), ...]`` in file order.
 
-    Views with an empty source list (``0``) are kept (loaders decide what to do with them).
+    Views with an empty source list (``0``) are kept (loaders decide what to do with them); a
+    view listed as its own source is an error.
     """
     path = require_file(path, "pair file")
     with open(path, "r", encoding="utf-8", errors="replace") as f:
@@ -363,6 +428,9 @@ def read_pair(path: PathLike) -> list[Pair]:
         except ValueError:
             raise MVSFormatError(path, src_no, f"expected integer view ids and float scores for "
                                                f"view {ref}, got {src_text[:60]!r}") from None
+        if ref in srcs:
+            raise MVSFormatError(path, src_no, f"expected the source views of view {ref} to be "
+                                               f"other views, got view {ref} itself among them")
         pairs.append((ref, srcs, scores))
     if len(rows) > 1 + 2 * num_views:
         extra_no, extra = rows[1 + 2 * num_views]
@@ -392,16 +460,66 @@ def write_pair(path: PathLike, pairs: Sequence[tuple[int, Sequence[int], Sequenc
 # Decode like PIL (which the official loaders use): no EXIF rotation.
 _READ_COLOR = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
 _READ_ANY = cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION
+_JPEG_SOI, _JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"  # the last chunk: length 0, type, CRC
+
+
+def _encoded(path: Path, what: str) -> np.ndarray:
+    """The bytes of an image file (``uint8 [N]``), checked to be complete.
+
+    A JPEG must end with its EOI marker (trailing NUL padding allowed), a PNG with its IEND
+    chunk; a truncated file would otherwise decode partly grey with only a warning on stderr.
+    """
+    data = np.fromfile(path, dtype=np.uint8)
+    head = data[:8].tobytes()
+    if head.startswith(_JPEG_SOI):
+        end = len(data)
+        while end > 2 and data[end - 1] == 0:
+            end -= 1
+        if data[end - 2:end].tobytes() != _JPEG_EOI:
+            raise MVSFormatError(path, None, f"expected a complete JPEG {what} ending with the EOI "
+                                             f"marker FF D9; the file ({len(data)} bytes) is "
+                                             f"truncated")
+    elif head == _PNG_SIGNATURE:
+        if data[-len(_PNG_IEND):].tobytes() != _PNG_IEND:
+            raise MVSFormatError(path, None, f"expected a complete PNG {what} ending with the IEND "
+                                             f"chunk; the file ({len(data)} bytes) is truncated")
+    return data
 
 
 def read_image(path: PathLike) -> np.ndarray:
-    """Read an 8-bit image as float32 RGB ``[H, W, 3]`` in [0, 1] (``/255``, no normalisation)."""
+    """Read an 8-bit image as float32 RGB ``[H, W, 3]`` in [0, 1] (``/255``, no normalisation).
+
+    Raises MVSFormatError naming the file if it is truncated (see :func:`_encoded`) or OpenCV
+    cannot decode it.
+    """
     path = require_file(path, "image")
-    img = cv2.imread(os.fspath(path), _READ_COLOR)
+    img = cv2.imdecode(_encoded(path, "image"), _READ_COLOR)
     if img is None:
         raise MVSFormatError(path, None, "expected a PNG/JPEG image that OpenCV can decode")
     img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     return img.astype(np.float32) / np.float32(255.0)  # as the official loaders: /255.
+
+
+def check_image(path: PathLike, what: str = "image") -> tuple[int, int]:
+    """Check that an image file is complete and decodes without error; ``(height, width)``.
+
+    Stricter than :func:`read_image` (meant to check a data set before a long run): besides the
+    end marker, the whole stream is decoded with PIL with ``LOAD_TRUNCATED_IMAGES`` off, which
+    raises on corrupt data inside the stream (e.g. a bad Huffman code) where OpenCV only prints
+    a libjpeg warning. Raises MVSFormatError naming the file.
+    """
+    path = require_file(path, what)
+    data = _encoded(path, what)
+    try:
+        with Image.open(BytesIO(data.tobytes())) as im:
+            im.load()
+            width, height = im.size
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as err:
+        raise MVSFormatError(path, None, f"expected a PNG/JPEG {what} that decodes without error "
+                                         f"({err})") from None
+    return height, width
 
 
 def write_image(path: PathLike, image: np.ndarray, jpeg_quality: int = 95) -> None:
@@ -423,7 +541,7 @@ def read_mask(path: PathLike, threshold: int = MASK_THRESHOLD) -> np.ndarray:
     A colour image counts a pixel as valid if any channel passes the threshold.
     """
     path = require_file(path, "mask image")
-    img = cv2.imread(os.fspath(path), _READ_ANY)
+    img = cv2.imdecode(_encoded(path, "mask image"), _READ_ANY)
     if img is None:
         raise MVSFormatError(path, None, "expected a mask image (8-bit PNG) that OpenCV can decode")
     mask = img > threshold

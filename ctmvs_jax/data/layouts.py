@@ -1,5 +1,5 @@
 """Writers of the real data sets' on-disk layouts, for synthetic scenes
-(:class:`ctmvs_jax.data.synthetic.Scene`).
+(:class:`ctmvs_jax.data.scene.Scene`).
 
 - :func:`write_dtu_train_layout`: the DTU training set as preprocessed for MVSNet/CasMVSNet::
 
@@ -27,25 +27,20 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import TYPE_CHECKING, Sequence
+from typing import Sequence
 
 import cv2
 import numpy as np
 
+from ..ply import write_ply
 from . import cameras as cam
 from .io import Camera, write_cam, write_image, write_list, write_pair, write_pfm
+from .scene import DTU_EVAL_LIGHT, DTU_NUM_DEPTH, DTU_NUM_LIGHTS, Scene
 
-if TYPE_CHECKING:  # pragma: no cover
-    from .synthetic import Scene
-
-# DTU's cam.txt depth line and lighting conditions.
-DTU_DEPTH_MIN, DTU_DEPTH_INTERVAL, DTU_NUM_DEPTH = 425.0, 2.5, 192
-DTU_NUM_LIGHTS = 7
-DTU_EVAL_LIGHT = 3
 TNT_INTERMEDIATE = ("Family", "Francis", "Horse", "Lighthouse", "M60", "Panther", "Playground", "Train")
 
 __all__ = ["write_dtu_train_layout", "write_dtu_eval_layout", "write_blendedmvs_layout",
-           "write_tanks_layout", "dtu_raw_geometry", "blendedmvs_name", "write_point_cloud"]
+           "write_tanks_layout", "dtu_raw_geometry", "blendedmvs_name"]
 
 
 def _mkdir(path: Path) -> Path:
@@ -80,14 +75,6 @@ def _scan_number(name: str) -> int:
     if not match:
         raise ValueError(f"expected a scan name ending in its number (e.g. 'scan3'), got {name!r}")
     return int(match.group(1))
-
-
-def write_point_cloud(path: Path, points: np.ndarray, colors: np.ndarray | None = None) -> None:
-    """Write ``points [P, 3]`` (and uint8 ``colors [P, 3]``) as a binary PLY with trimesh."""
-    import trimesh
-
-    _mkdir(Path(path).parent)
-    trimesh.PointCloud(np.asarray(points, np.float64), colors=colors).export(str(path))
 
 
 def dtu_raw_geometry(height: int, width: int, intrinsic: np.ndarray):
@@ -177,8 +164,8 @@ def write_dtu_eval_layout(root, scenes: Sequence["Scene"], light: int = DTU_EVAL
             write_cam(cam_dir / f"{v:08d}_cam.txt",
                       Camera(s.extrinsics[v], s.intrinsics[v], s.depth_min, s.depth_interval))
         write_pair(root / s.name / "pair.txt", s.pairs())
-        write_point_cloud(root / "Points" / "stl" / f"stl{_scan_number(s.name):03d}_total.ply",
-                          s.points, s.point_colors)
+        write_ply(root / "Points" / "stl" / f"stl{_scan_number(s.name):03d}_total.ply",
+                  s.points, s.point_colors)
     write_list(root / "test.txt", [s.name for s in scenes])
     return root
 
@@ -255,6 +242,6 @@ def write_tanks_layout(root, scenes: Sequence["Scene"], split: str = "intermedia
                              num_depth=num_depth, depth_max=hi))
             write_cam(cams1 / f"{v:08d}_cam.txt", Camera(s.extrinsics[v], s.intrinsics[v], lo, hi))
         write_pair(base / "pair.txt", s.pairs())
-        write_point_cloud(base / f"{name}.ply", s.points, s.point_colors)
+        write_ply(base / f"{name}.ply", s.points, s.point_colors)
     write_list(root / f"{split}.txt", names[:len(scenes)])
     return root

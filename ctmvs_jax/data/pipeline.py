@@ -153,6 +153,13 @@ class Pipeline:
         return order.reshape(shape)[:, p], valid.reshape(shape)[:, p]
 
     # -- iteration ---------------------------------------------------------------------------
+    def fetch(self, epoch: int, index: int):
+        """Sample ``index`` of ``epoch``: ``dataset.epoch_item(epoch, index)`` where the dataset
+        has it (data that differs per epoch, e.g. :class:`~ctmvs_jax.data.stream.SyntheticStream`'s
+        fresh scenes), else ``dataset[index]``."""
+        epoch_item = getattr(self.dataset, "epoch_item", None)
+        return epoch_item(epoch, index) if epoch_item is not None else self.dataset[index]
+
     def _collate(self, samples, valid) -> dict:
         leading = (self.num_devices, self.batch_size_per_device)
         batch = collate(samples, leading)
@@ -168,14 +175,14 @@ class Pipeline:
         steps = range(start_step, self.steps_per_epoch)
         if self.num_workers == 0:
             for step in steps:
-                batch = self._collate([self.dataset[int(i)] for i in indices[step]], valid[step])
+                batch = self._collate([self.fetch(epoch, int(i)) for i in indices[step]], valid[step])
                 self._epoch, self._step = epoch, step + 1
                 yield batch
             self._epoch, self._step = epoch + 1, 0
             return
         ready: queue.Queue = queue.Queue(maxsize=self.prefetch)
         stop = threading.Event()
-        thread = threading.Thread(target=self._produce, args=(indices, valid, steps, ready, stop),
+        thread = threading.Thread(target=self._produce, args=(epoch, indices, valid, steps, ready, stop),
                                   name="ctmvs-data-producer", daemon=True)
         thread.start()
         try:
@@ -198,7 +205,7 @@ class Pipeline:
                     pass
             thread.join()
 
-    def _produce(self, indices, valid, steps, ready: queue.Queue, stop: threading.Event) -> None:
+    def _produce(self, epoch, indices, valid, steps, ready: queue.Queue, stop: threading.Event) -> None:
         """Submit decoding ``prefetch`` batches ahead, collate in order, hand over through ``ready``."""
 
         def put(item) -> bool:
@@ -216,7 +223,7 @@ class Pipeline:
             for step in steps:
                 if stop.is_set():
                     return
-                pending.append((step, [pool.submit(self.dataset.__getitem__, int(i))
+                pending.append((step, [pool.submit(self.fetch, epoch, int(i))
                                        for i in indices[step]]))
                 if len(pending) > self.prefetch:
                     s, futures = pending.popleft()

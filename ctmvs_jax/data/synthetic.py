@@ -25,16 +25,15 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from . import cameras as cam
-from .layouts import (DTU_DEPTH_INTERVAL, DTU_DEPTH_MIN, DTU_NUM_DEPTH, DTU_NUM_LIGHTS,
-                      write_blendedmvs_layout, write_dtu_eval_layout, write_dtu_train_layout,
+from .layouts import (write_blendedmvs_layout, write_dtu_eval_layout, write_dtu_train_layout,
                       write_tanks_layout)
-from .render import BOX, CYLINDER, ELLIPSOID, Lights, Primitives, render_view, render_views
+from .render import BOX, CYLINDER, ELLIPSOID, Lights, Primitives, render_views
+from .scene import DTU_DEPTH_INTERVAL, DTU_DEPTH_MIN, DTU_NUM_DEPTH, DTU_NUM_LIGHTS, Scene
 from .textures import texture_atlas
 
 # Slots per primitive kind (fixed so one compiled renderer serves every scene).
@@ -44,69 +43,6 @@ TABLE_RADIUS = 230.0
 __all__ = ["Scene", "generate_scene", "generate_scenes", "make_primitives", "make_lights",
            "write_dtu_train_layout", "write_dtu_eval_layout", "write_blendedmvs_layout",
            "write_tanks_layout", "main"]
-
-
-@dataclass
-class Scene:
-    """One rendered scene (``V`` views, ``L`` lighting conditions, ``H x W`` images).
-
-    Attributes:
-      name: e.g. ``"scan3"``; seed: the generator seed.
-      images: uint8 ``[V, L, H, W, 3]`` RGB.
-      depths: float32 ``[V, H, W]`` camera-z depth in mm, 0 where no surface.
-      masks: bool ``[V, H, W]``: a surface inside ``[depth_min, depth_min + interval * D]``.
-      intrinsics: float32 ``[V, 3, 3]`` at ``H x W``; extrinsics: float32 ``[V, 4, 4]``
-        world-to-camera.
-      points: float32 ``[P, 3]`` ground-truth surface points (every valid pixel of every view
-        lifted to 3D, thinned on a ``point_spacing`` voxel grid); point_colors: uint8 ``[P, 3]``.
-      pair_scores: float64 ``[V, V]`` MVSNet view-selection scores.
-      depth_min / depth_interval / num_depth: the sweep written into the cam files.
-      primitives / lights / atlas: the scene description, to re-render at other resolutions.
-    """
-
-    name: str
-    seed: int
-    images: np.ndarray
-    depths: np.ndarray
-    masks: np.ndarray
-    intrinsics: np.ndarray
-    extrinsics: np.ndarray
-    points: np.ndarray
-    point_colors: np.ndarray
-    pair_scores: np.ndarray
-    primitives: Primitives
-    lights: Lights
-    atlas: np.ndarray = field(repr=False)
-    depth_min: float = DTU_DEPTH_MIN
-    depth_interval: float = DTU_DEPTH_INTERVAL
-    num_depth: int = DTU_NUM_DEPTH
-
-    @property
-    def num_views(self) -> int:
-        return self.images.shape[0]
-
-    @property
-    def num_lights(self) -> int:
-        return self.images.shape[1]
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return self.images.shape[2], self.images.shape[3]
-
-    @property
-    def depth_max(self) -> float:
-        return self.depth_min + self.depth_interval * self.num_depth
-
-    def pairs(self, num_src: int = 10):
-        """``pair.txt`` entries from the view-selection scores."""
-        return cam.select_views(self.pair_scores, num_src)
-
-    def render(self, intrinsic: np.ndarray, extrinsic: np.ndarray, height: int, width: int,
-               shade: bool = False):
-        """Re-render this scene through any camera: ``(depth [H, W], images [L, H, W, 3] | None)``."""
-        depth, _, images = render_view(self.primitives, intrinsic, extrinsic, height, width,
-                                       self.atlas if shade else None, self.lights if shade else None)
-        return depth, images
 
 
 # ----------------------------------------------------------------------------------------------

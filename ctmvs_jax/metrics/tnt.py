@@ -1,0 +1,69 @@
+"""The Tanks-and-Temples F-score (numpy + scipy, no JAX): precision / recall of the
+reconstruction against the GT cloud at a distance threshold ``tau``, as the T&T toolbox's
+``EvaluateHisto`` (see :func:`tnt_fscore` for the differences: an axis-aligned crop box)."""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from .neighbors import nearest_distances
+
+__all__ = ["FScore", "voxel_downsample", "tnt_fscore"]
+
+
+class FScore(NamedTuple):
+    """Precision, recall (fractions in [0, 1]) and their harmonic mean."""
+
+    precision: float
+    recall: float
+    fscore: float
+
+
+def voxel_downsample(points, voxel_size: float) -> np.ndarray:
+    """Mean of the points in each occupied voxel of side ``voxel_size`` (grid anchored at the
+    cloud's minimum corner, like Open3D's ``voxel_down_sample``) -> ``[M, 3]``."""
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(points) == 0 or voxel_size <= 0:
+        return points
+    keys = np.floor((points - points.min(0)) / voxel_size).astype(np.int64)
+    dims = keys.max(0) + 1
+    flat = np.ravel_multi_index(keys.T, dims)
+    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    sums = np.stack([np.bincount(inverse, weights=points[:, k]) for k in range(3)], axis=1)
+    return sums / counts[:, None]
+
+
+def tnt_fscore(points, gt_points, tau: float, transform=None, crop_bbox=None,
+               voxel_size: float | None = None, workers: int = -1) -> FScore:
+    """Tanks-and-Temples precision / recall / F-score at threshold ``tau``.
+
+    As the T&T toolbox's ``EvaluateHisto``: the reconstruction is moved by ``transform``
+    (``[4, 4]``, the given alignment), both clouds are cropped (here: an axis-aligned
+    ``crop_bbox [2, 3]``; the official crop is a polygon volume) and voxel-downsampled
+    (``voxel_size``, default ``tau / 2`` as the toolbox's ``run.py``; 0 disables), then
+    precision = fraction of reconstructed points within ``tau`` of the GT, recall = fraction
+    of GT points within ``tau`` of the reconstruction (strict ``<``), F = 2PR / (P + R).
+    """
+    src = np.asarray(points, np.float64).reshape(-1, 3)
+    gt = np.asarray(gt_points, np.float64).reshape(-1, 3)
+    if transform is not None:
+        transform = np.asarray(transform, np.float64)
+        if transform.shape != (4, 4):
+            raise ValueError(f"tnt_fscore: transform must be 4x4, got {transform.shape}")
+        src = src @ transform[:3, :3].T + transform[:3, 3]
+    if crop_bbox is not None:
+        box = np.asarray(crop_bbox, np.float64).reshape(2, 3)
+        src = src[np.all((src >= box[0]) & (src <= box[1]), axis=1)]
+        gt = gt[np.all((gt >= box[0]) & (gt <= box[1]), axis=1)]
+    voxel = tau / 2.0 if voxel_size is None else voxel_size
+    src = voxel_downsample(src, voxel)
+    gt = voxel_downsample(gt, voxel)
+    if len(src) == 0 or len(gt) == 0:
+        return FScore(0.0, 0.0, 0.0)
+    precision = float(np.mean(nearest_distances(src, gt, math.inf, workers) < tau))
+    recall = float(np.mean(nearest_distances(gt, src, math.inf, workers) < tau))
+    fscore = 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
+    return FScore(precision, recall, fscore)

@@ -1,0 +1,93 @@
+"""Which implementation each op family takes: the CPU-tuned forms or the plain XLA ops.
+
+Every CPU-tuned form is an exact rewrite of a plain op that was measured faster on XLA:CPU
+(``ctmvs_jax.conv_ops``, ``ctmvs_jax.deform_conv``); on GPUs and TPUs the plain ops are what
+XLA's own kernels (cuDNN, the TPU convolution emitter) are built for. Families:
+
+- ``conv3d``: ``cpu_tuned`` = depth taps folded into one 2D convolution
+  (``conv3d_depth_folded``); ``xla`` = ``lax.conv_general_dilated`` in 3D.
+- ``kernel_grad``: ``cpu_tuned`` = 2D kernel gradients as tap-by-tap matrix products
+  (``conv2d_kernel_grad``, also the DFGA deconvolution's); ``xla`` = autodiff.
+- ``schedule``: ``cpu_tuned`` = hand-written backward passes that keep only the inputs, recompute
+  in the backward pass and order XLA's schedule with data dependencies (``add_dependency``);
+  ``xla`` = none of it (autodiff keeps what it keeps, XLA schedules).
+- ``transpose``: ``cpu_tuned`` = transposed convolutions as sub-pixel phases of stride-1
+  convolutions (``conv_transpose_subpixel``); ``xla`` = one lhs-dilated convolution
+  (``lax.conv_transpose``'s form).
+- ``dcn``: ``cpu_tuned`` = the row-gather deformable convolution with its hand-written VJP;
+  ``xla`` = 36 plain gathers of the projected table, autodiff (scatter-adds).
+
+A spec string (``CTMVSNetConfig.ops``) is ``"auto"``, ``"cpu_tuned"`` or ``"xla"``, optionally
+followed by per-family overrides: ``"xla,dcn=cpu_tuned"``. ``auto`` picks by
+``jax.default_backend()``: ``cpu`` -> ``cpu_tuned``, anything else -> ``xla``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+FORMS = ("cpu_tuned", "xla")
+FAMILIES = ("conv3d", "kernel_grad", "schedule", "transpose", "dcn")
+
+
+@dataclass(frozen=True)
+class OpForms:
+    """The resolved form (``"cpu_tuned"`` or ``"xla"``) of every op family; hashable, so it can
+    be a Flax module attribute. Fields: see the module docstring."""
+
+    conv3d: str = "cpu_tuned"
+    kernel_grad: str = "cpu_tuned"
+    schedule: str = "cpu_tuned"
+    transpose: str = "cpu_tuned"
+    dcn: str = "cpu_tuned"
+
+    def __post_init__(self):
+        for family in FAMILIES:
+            if getattr(self, family) not in FORMS:
+                raise ValueError(f"OpForms.{family}: expected one of {FORMS}, got "
+                                 f"{getattr(self, family)!r}")
+
+    def tuned(self, family: str) -> bool:
+        """Whether ``family`` takes its CPU-tuned form."""
+        return getattr(self, family) == "cpu_tuned"
+
+
+CPU_TUNED = OpForms()
+PLAIN_XLA = OpForms(*(("xla",) * len(FAMILIES)))
+
+
+def auto_form(backend: str | None = None) -> str:
+    """``"cpu_tuned"`` on the CPU backend, ``"xla"`` elsewhere (``backend`` defaults to
+    ``jax.default_backend()``)."""
+    if backend is None:
+        import jax  # here, so that the config module can validate specs without importing jax
+
+        backend = jax.default_backend()
+    return "cpu_tuned" if backend == "cpu" else "xla"
+
+
+def resolve_ops(spec: str | OpForms | None, backend: str | None = None) -> OpForms:
+    """The :class:`OpForms` of a spec string (see the module docstring), an :class:`OpForms`
+    (returned as is) or ``None`` (= ``"auto"``).
+
+    Raises ``ValueError`` naming ``CTMVSNetConfig.ops`` and the accepted values otherwise.
+    """
+    if isinstance(spec, OpForms):
+        return spec
+    text = "auto" if spec is None else str(spec)
+    base, *overrides = [part.strip() for part in text.split(",")]
+    accepted = ("auto",) + FORMS
+    if base not in accepted:
+        raise ValueError(f"CTMVSNetConfig.ops={text!r}: expected 'auto', 'cpu_tuned' or 'xla', "
+                         f"optionally followed by ',family=form' overrides (families: "
+                         f"{', '.join(FAMILIES)})")
+    default = auto_form(backend) if base == "auto" else base
+    forms = {family: default for family in FAMILIES}
+    for item in overrides:
+        family, _, form = (s.strip() for s in item.partition("="))
+        if family not in FAMILIES or form not in accepted:
+            raise ValueError(f"CTMVSNetConfig.ops={text!r}: override {item!r} must be family=form "
+                             f"with family in {FAMILIES} and form in {accepted}")
+        forms[family] = auto_form(backend) if form == "auto" else form
+    return dataclasses.replace(CPU_TUNED, **forms)

@@ -1,0 +1,161 @@
+"""Op forms (``CTMVSNetConfig.ops``): the spec, and the CPU-tuned forms against the plain XLA ops
+on CPU for every layer that has two: values, input and parameter gradients, BatchNorm
+statistics; then one whole train step of a small model.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import small_model_config, tiny_train_batch
+from ctmvs_jax.config import CTMVSNetConfig
+from ctmvs_jax.deform_conv import DeformConv2d
+from ctmvs_jax.layers import Conv, ConvBnReLU, DeconvBnReLU
+from ctmvs_jax.op_forms import CPU_TUNED, PLAIN_XLA, resolve_ops
+
+# Hand-written kernel gradients without the schedule ordering (custom VJP, no add_dependency).
+TUNED_UNSCHEDULED = dataclasses.replace(CPU_TUNED, schedule="xla")
+
+
+def test_resolve_ops_spec():
+    assert resolve_ops("auto", backend="cpu") == CPU_TUNED
+    assert resolve_ops("auto", backend="gpu") == PLAIN_XLA
+    assert resolve_ops(None, backend="tpu") == PLAIN_XLA
+    assert resolve_ops("xla,dcn=cpu_tuned") == dataclasses.replace(PLAIN_XLA, dcn="cpu_tuned")
+    assert resolve_ops("cpu_tuned, conv3d=auto", backend="gpu").conv3d == "xla"
+    assert resolve_ops("auto") == (CPU_TUNED if jax.default_backend() == "cpu" else PLAIN_XLA)
+    for bad in ("fast", "xla,conv=xla", "xla,dcn=slow"):
+        with pytest.raises(ValueError, match="CTMVSNetConfig.ops"):
+            resolve_ops(bad)
+    with pytest.raises(ValueError, match="CTMVSNetConfig.ops"):
+        CTMVSNetConfig(ops="gpu")
+    assert CTMVSNetConfig(ops="xla,transpose=cpu_tuned").ops == "xla,transpose=cpu_tuned"
+
+
+def _random_like(tree, seed, scale=0.3):
+    rng = np.random.default_rng(seed)
+    return jax.tree.map(lambda a: jnp.asarray(scale * rng.normal(size=a.shape), a.dtype), tree)
+
+
+def _run(module, variables, x, cotangent, train):
+    """``(out, batch_stats, input grad, param grads)`` of ``sum(out * cotangent)``."""
+
+    def loss(params, x):
+        args = (x, train) if train is not None else (x,)
+        out, updates = module.apply({**variables, "params": params}, *args,
+                                    mutable=["batch_stats"])
+        return jnp.sum(out * cotangent), (out, updates.get("batch_stats", {}))
+
+    (_, (out, stats)), (p_grad, x_grad) = jax.jit(
+        jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))(variables["params"], x)
+    return out, stats, x_grad, p_grad
+
+
+def _assert_close(a, b, what, atol=None):
+    for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree.leaves(b)):
+        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+        scale = max(np.abs(y).max(), 1e-6)
+        np.testing.assert_allclose(x, y, rtol=2e-4, atol=2e-5 * scale if atol is None else atol,
+                                   err_msg=f"{what} {jax.tree_util.keystr(path)}")
+
+
+LAYERS = {
+    # 3D convs (conv3d family): depth-folded vs lax.conv_general_dilated 3D.
+    "conv3d_s1": (lambda ops: ConvBnReLU(8, 3, 1, ndim=3, ops=ops), (1, 8, 8, 8, 4), True),
+    "conv3d_s2": (lambda ops: ConvBnReLU(8, 3, 2, ndim=3, ops=ops), (1, 8, 8, 8, 4), True),
+    "conv3d_1x1x1": (lambda ops: ConvBnReLU(1, 1, 1, 0, ndim=3, ops=ops), (2, 4, 4, 4, 6), True),
+    "conv3d_bias": (lambda ops: Conv(1, (3, 3, 3), ops=ops), (1, 8, 4, 4, 8), None),
+    # 2D kernel gradients (kernel_grad / schedule): every branch of conv2d_kernel_grad.
+    "conv2d_k5_s2": (lambda ops: ConvBnReLU(8, 5, 2, ndim=2, ops=ops), (2, 16, 16, 4), True),
+    "conv2d_shift_out_grad": (lambda ops: ConvBnReLU(8, 3, ndim=2, ops=ops), (2, 8, 8, 32), True),
+    "conv2d_one_product": (lambda ops: ConvBnReLU(2, 3, ndim=2, ops=ops), (2, 8, 8, 32), True),
+    "conv2d_patch": (lambda ops: Conv(8, (2, 2), strides=2, padding=((0, 0),) * 2, ops=ops),
+                     (2, 8, 8, 4), None),
+    "conv2d_1x1": (lambda ops: Conv(6, (1, 1), ops=ops), (2, 8, 8, 4), None),
+    # Transposed convs (transpose): sub-pixel phases vs lax's dilated form.
+    "deconv3d": (lambda ops: DeconvBnReLU(4, 3, 2, 1, 1, ndim=3, ops=ops), (1, 4, 4, 4, 8), True),
+    "deconv2d_dfga": (lambda ops: DeconvBnReLU(16, 4, 2, 1, 0, ndim=2, ops=ops), (1, 4, 6, 24),
+                      True),
+}
+
+
+@pytest.mark.parametrize("name", sorted(LAYERS))
+def test_layer_forms_agree(name):
+    make, shape, train = LAYERS[name]
+    x = jnp.asarray(np.random.default_rng(1).normal(size=shape), jnp.float32)
+    args = (x, train) if train is not None else (x,)
+    variables = make(CPU_TUNED).init(jax.random.PRNGKey(0), *args)
+    variables = {**variables, "params": _random_like(variables["params"], 2)}
+    cotangent = None
+    results = {}
+    for forms in (CPU_TUNED, TUNED_UNSCHEDULED, PLAIN_XLA):
+        module = make(forms)
+        if cotangent is None:
+            out_shape = jax.eval_shape(lambda: module.apply(variables, *args,
+                                                            mutable=["batch_stats"])[0])
+            cotangent = jnp.asarray(np.random.default_rng(3).normal(size=out_shape.shape),
+                                    jnp.float32)
+        results[forms] = _run(module, variables, x, cotangent, train)
+    reference = results[PLAIN_XLA]
+    assert float(jnp.abs(reference[2]).max()) > 0  # the input gradient is not trivially zero
+    for forms in (CPU_TUNED, TUNED_UNSCHEDULED):
+        for what, got, want in zip(("output", "batch_stats", "input grad", "param grads"),
+                                   results[forms], reference):
+            _assert_close(got, want, f"{name} {forms}: {what}")
+
+
+def test_deform_conv_forms_agree():
+    """Row-gather DCN (custom VJP) vs plain gathers + autodiff, offsets of several pixels
+    (corners outside the image included)."""
+    x = jnp.asarray(np.random.default_rng(4).normal(size=(2, 8, 8, 8)), jnp.float32)
+    variables = DeformConv2d(4, ops=CPU_TUNED).init(jax.random.PRNGKey(0), x)
+    params = _random_like(variables["params"], 5)
+    params["conv_offset_mask"] = _random_like(params["conv_offset_mask"], 6, scale=1.0)
+    variables = {"params": params}
+    cotangent = jnp.asarray(np.random.default_rng(7).normal(size=(2, 8, 8, 4)), jnp.float32)
+    tuned = _run(DeformConv2d(4, ops=CPU_TUNED), variables, x, cotangent, None)
+    plain = _run(DeformConv2d(4, ops=PLAIN_XLA), variables, x, cotangent, None)
+    assert float(jnp.abs(plain[0]).max()) > 0
+    for what, got, want in zip(("output", "batch_stats", "input grad", "param grads"), tuned, plain):
+        _assert_close(got, want, f"dcn: {what}")
+
+
+def test_train_step_forms_agree():
+    """One whole train step (forward, loss, gradients, BatchNorm statistics, optimiser update)
+    of a small model with every family CPU-tuned vs every family plain XLA."""
+    from ctmvs_jax import train as T
+    from ctmvs_jax.config import LossConfig, OptimConfig
+    from ctmvs_jax.model import CTMVSNet
+
+    config = dataclasses.replace(small_model_config(), ndepths=(8, 8, 8))
+    batch = tiny_train_batch(height=32, width=32, views=2)
+    optim_config, loss_config = OptimConfig(lr=1e-3, warmup_iters=0), LossConfig(fm_weight=0.0)
+    tx = T.make_optimizer(optim_config, steps_per_epoch=10)
+    schedule = T.learning_rate_schedule(optim_config, 10)
+    model = CTMVSNet(dataclasses.replace(config, ops="cpu_tuned"))
+    shapes = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), *T.model_inputs(batch)))
+    variables = {"params": _random_like(shapes["params"], 8, scale=0.1),
+                 "batch_stats": jax.tree_util.tree_map_with_path(
+                     lambda path, s: jnp.full(s.shape, float(path[-1].key == "var")),
+                     shapes["batch_stats"])}
+    results = {}
+    for ops in ("cpu_tuned", "xla"):
+        model = CTMVSNet(dataclasses.replace(config, ops=ops))
+        state = T.create_train_state(variables, tx)
+        step = jax.jit(lambda s, b: T.train_step(s, b, model=model, tx=tx,
+                                                 weights=T.loss_weights(loss_config),
+                                                 schedule=schedule, axis_name=None))
+        new_state, metrics, depth = step(state, batch)
+        results[ops] = (new_state.params, new_state.batch_stats, metrics["loss/total"],
+                        metrics["grad_norm"], depth)
+    assert float(results["xla"][3]) > 0 and np.isfinite(float(results["xla"][2]))
+    for what, got, want in zip(("params", "batch_stats", "loss", "grad_norm", "depth"),
+                               results["cpu_tuned"], results["xla"]):
+        # Adam's first step is lr * g / (|g| + eps): where |g| is near eps, rounding-level
+        # differences of g change the step (measured: 1 of 1024 entries of one kernel moved
+        # 3.5e-5 = 3.5 % of lr), so parameters agree to 10 % of the learning rate.
+        _assert_close(got, want, f"train step: {what}",
+                      atol=0.1 * optim_config.lr if what == "params" else None)

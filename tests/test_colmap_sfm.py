@@ -1,0 +1,243 @@
+"""Photos -> structure from motion (pycolmap) -> MVSNet scene, end to end on a rendered scene.
+
+14 views at 320x256 of a synthetic scene (one light) plus one blank photo go through
+``colmap.reconstruct`` with its defaults (SIMPLE_RADIAL camera, exhaustive matching,
+undistortion). Checks:
+
+- the recovered cameras match the GT after a similarity (Umeyama on the camera centres):
+  rotation error < 1 degree, centres within 1 % of the scene size (the GT cloud's bounding-box
+  diagonal); the blank photo is reported as dropped;
+- the GT depth maps, resampled into the undistorted images through the estimated distortion and
+  divided by the similarity's scale, fused with the converted cams and ``pair.txt``, give a cloud
+  that, mapped by the same similarity, lies on the GT cloud: more than 60 % of the GT pixels
+  survive the consistency check and their median distance is < 0.25 % of the scene size
+  (measured 71-72 % and 0.10-0.13 % over three SfM runs; the same cams with the focal length
+  5 % off give 55 % and 0.24 %, 10 % off 38 % and 0.40 %; a camera-to-world / world-to-camera
+  mix-up or a K at another resolution far worse) -- the cameras checked through fusion,
+  independently of the network;
+- ``eval.py`` with the shipped checkpoint on the converted scene (the ``synthetic`` preset:
+  96x160 for these 320x255 undistorted images, 3 consistent views to fuse) gives a cloud whose
+  median distance to the GT cloud is under 10 % of the scene size: measured 3.3 % with the
+  current (weak) checkpoint, 105 % with every sweep 1.8x too deep (a wrong depth range). The
+  network is the weakest link here, so the bound is loose; the cameras are checked tightly
+  through the GT depth maps above;
+- the errors: pycolmap missing, fewer than 3 photos, mixed sizes, no overlap, too few images
+  registered -- and no output folder (nor temporary sibling) is left behind by a failure.
+
+pycolmap is in the ``test`` extra: the module is skipped without it locally, and fails in CI.
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import cKDTree
+
+from conftest import REPO_ROOT
+from ctmvs_jax import demo, fusion
+from ctmvs_jax.data import cameras as cam
+from ctmvs_jax.data import colmap, io, synthetic
+
+try:
+    import pycolmap  # noqa: F401
+except ImportError:
+    if os.environ.get("CI"):
+        raise
+    pytest.skip("pycolmap is not installed (pip install -e '.[colmap]')", allow_module_level=True)
+
+SEED, H, W, V = 11, 256, 320, 14
+BLANK = "zz_blank.png"
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray):
+    """``(s, R, t)`` minimising ``|s R src + t - dst|^2`` over ``[N, 3]`` point sets."""
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src - mu_s, dst - mu_d
+    u, sig, vt = np.linalg.svd(xd.T @ xs / len(src))
+    d = np.eye(3)
+    d[2, 2] = np.sign(np.linalg.det(u @ vt))
+    rot = u @ d @ vt
+    scale = np.trace(np.diag(sig) @ d) / ((xs ** 2).sum() / len(src))
+    return scale, rot, mu_d - scale * rot @ mu_s
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return synthetic.generate_scene(SEED, height=H, width=W, num_views=V, num_lights=1)
+
+
+@pytest.fixture(scope="module")
+def photos(scene, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("photos")
+    for v in range(V):
+        io.write_image(folder / f"view_{v:02d}.png", scene.images[v, 0])
+    io.write_image(folder / BLANK, np.full((H, W, 3), 128, np.uint8))  # no features at all
+    return folder
+
+
+@pytest.fixture(scope="module")
+def sfm(photos, tmp_path_factory):
+    out = tmp_path_factory.mktemp("scenes") / "scan1"
+    return colmap.reconstruct(photos, out, progress=False)
+
+
+@pytest.fixture(scope="module")
+def converted(sfm, scene):
+    """Per converted view: GT index, cams; the similarity COLMAP -> GT; the scene size."""
+    out = sfm.out
+    names = (out / "image_names.txt").read_text().split()
+    gt_index = [int(n[5:7]) for n in names]
+    cams = [io.read_cam(out / "cams" / f"{v:08d}_cam.txt") for v in range(len(names))]
+    extrinsics = np.stack([c.extrinsic for c in cams]).astype(np.float64)
+    intrinsics = np.stack([c.intrinsic for c in cams]).astype(np.float64)
+    similarity = umeyama(cam.camera_centers(extrinsics),
+                         cam.camera_centers(scene.extrinsics[gt_index].astype(np.float64)))
+    size = float(np.linalg.norm(scene.points.max(0) - scene.points.min(0)))
+    return dict(names=names, gt_index=gt_index, extrinsics=extrinsics, intrinsics=intrinsics,
+                similarity=similarity, size=size, tree=cKDTree(scene.points))
+
+
+def cloud_distances(points: np.ndarray, converted) -> np.ndarray:
+    """Distances (mm) of COLMAP-frame points, mapped by the similarity, to the GT cloud."""
+    s, rot, t = converted["similarity"]
+    return converted["tree"].query(s * np.asarray(points, np.float64) @ rot.T + t)[0]
+
+
+def test_layout_and_dropped_photo(sfm, photos):
+    out = sfm.out
+    assert sfm.dropped == [BLANK] and len(sfm.registered) == V and sfm.matcher == "exhaustive"
+    assert sorted(p.name for p in (out / "images").iterdir()) == [f"{v:08d}.jpg" for v in range(V)]
+    assert (out / "pair.txt").is_file() and (out / "sparse" / "cameras.bin").is_file()
+    meta = json.loads((out / "sfm.json").read_text())
+    assert meta["dropped"] == [BLANK] and set(meta["seconds"]) == set(colmap.sfm.PHASES)
+    assert colmap.read_model(out / "sparse").cameras[1].model == "PINHOLE"  # undistorted
+    assert sorted(p.name for p in out.parent.iterdir()) == ["scan1"]  # no temporary folders
+
+
+def test_cameras_match_the_gt_up_to_a_similarity(scene, converted):
+    s, rot, t = converted["similarity"]
+    centers = cam.camera_centers(converted["extrinsics"])
+    gt_ext = scene.extrinsics[converted["gt_index"]].astype(np.float64)
+    errors = np.linalg.norm(s * centers @ rot.T + t - cam.camera_centers(gt_ext), axis=1)
+    assert errors.max() < 0.01 * converted["size"], errors / converted["size"]
+    # World-to-camera rotations: R_gt ~ R_colmap rot^T.
+    rel = converted["extrinsics"][:, :3, :3] @ rot.T @ gt_ext[:, :3, :3].transpose(0, 2, 1)
+    angles = np.degrees(np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    assert angles.max() < 1.0, angles
+
+
+def test_depth_ranges_contain_the_surface(scene, sfm, converted):
+    s = converted["similarity"][0]
+    result = sfm.conversion
+    widening = []
+    for v, j in enumerate(converted["gt_index"]):
+        gt = scene.depths[j][scene.masks[j]] / s
+        inside = np.mean((gt >= result.depth_min[v]) & (gt <= result.depth_max[v]))
+        assert inside > 0.97, (v, inside)
+        assert result.depth_min[v] > 0.5 * gt.min()
+        widening.append(result.depth_max[v] / gt.max())
+    # Wrong matches on the checkerboards triangulate stray far points (up to 2.5x the surface
+    # depth, ~5 % of a view's points at worst): most ranges end near the surface, none absurdly far.
+    assert np.median(widening) < 1.3 and max(widening) < 3.0, np.round(widening, 2)
+
+
+def undistorted_gt_depths(scene, sfm, converted) -> np.ndarray:
+    """GT depth maps ``[V, H', W']`` in the undistorted images, in COLMAP units: each undistorted
+    pixel is distorted with the estimated SIMPLE_RADIAL camera and reads the GT depth there."""
+    f, cx, cy, k1 = sfm.camera["params"]
+    height, width = io.read_image(sfm.out / "images" / "00000000.jpg").shape[:2]
+    x, y = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    out = []
+    for v, j in enumerate(converted["gt_index"]):
+        k = converted["intrinsics"][v]
+        xn, yn = (x - k[0, 2]) / k[0, 0], (y - k[1, 2]) / k[1, 1]
+        factor = 1.0 + k1 * (xn ** 2 + yn ** 2)
+        u = (f * xn * factor + cx - 0.5).astype(np.float32)  # COLMAP -> MVSNet pixel centres
+        w = (f * yn * factor + cy - 0.5).astype(np.float32)
+        out.append(cv2.remap(scene.depths[j], u, w, cv2.INTER_NEAREST, borderValue=0))
+    return np.stack(out) / converted["similarity"][0]
+
+
+def test_gt_depth_fused_with_the_converted_cams_lies_on_the_gt(scene, sfm, converted):
+    depths = undistorted_gt_depths(scene, sfm, converted).astype(np.float32)
+    pairs = [(ref, list(srcs)) for ref, srcs, _ in io.read_pair(sfm.out / "pair.txt")]
+    result = fusion.fuse(depths, None, None, converted["intrinsics"].astype(np.float32),
+                         converted["extrinsics"].astype(np.float32), pairs, method="normal")
+    kept = len(result.points) / (depths > 0).sum()
+    distances = cloud_distances(result.points, converted) / converted["size"]
+    assert kept > 0.6, kept
+    assert np.median(distances) < 0.0025, np.median(distances)
+
+
+@pytest.mark.slow
+def test_eval_on_the_converted_scene_gives_a_cloud_on_the_gt(sfm, converted, tmp_path):
+    out = tmp_path / "eval"
+    command = [sys.executable, "eval.py", "--preset", "synthetic", "--data", str(sfm.out.parent),
+               "--checkpoint", str(demo.DEMO_CHECKPOINT), "--out", str(out), "--no-progress",
+               "data.dataset=general", "fusion.thres_view=3"]
+    done = subprocess.run(command, cwd=REPO_ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"),
+                          capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-4000:]
+    points = np.asarray(trimesh.load(out / "scan1.ply").vertices)
+    assert len(points) >= 500, len(points)  # measured 6784
+    distances = cloud_distances(points, converted) / converted["size"]
+    assert np.median(distances) < 0.10, np.median(distances)
+
+
+# ---------------------------------------------------------------------------------------------- errors
+
+def test_pycolmap_missing_names_the_extra(photos, tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "pycolmap", None)  # import pycolmap -> ImportError
+    assert colmap.main(["--images", str(photos), "--out", str(tmp_path / "scan1")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert '".[colmap]"' in err and len(err.splitlines()) == 1
+    assert not any(tmp_path.iterdir())
+
+
+def test_too_few_and_mixed_size_photos(scene, tmp_path):
+    few = tmp_path / "few"
+    few.mkdir()
+    for v in range(2):
+        io.write_image(few / f"view_{v:02d}.png", scene.images[v, 0])
+    with pytest.raises(colmap.SfmError, match="found 2 image.*at least 3"):
+        colmap.reconstruct(few, tmp_path / "out", progress=False)
+    with pytest.raises(ValueError, match="inside the photos folder"):
+        colmap.reconstruct(few, few / "scene", progress=False)
+    io.write_image(few / "small.png", scene.images[2, 0][::2, ::2])
+    with pytest.raises(colmap.SfmError, match=rf"mixed sizes \({W}x{H}: 2 .*{W // 2}x{H // 2}: "
+                                              rf"1 \(small.png\)"):
+        colmap.reconstruct(few, tmp_path / "out", progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["few"]
+
+
+def test_photos_without_overlap(tmp_path):
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    rng = np.random.default_rng(0)
+    for k in range(3):  # unrelated random textures: features, but no consistent geometry
+        noise = cv2.resize(rng.integers(0, 256, (32, 40, 3), dtype=np.uint8), (W, H),
+                           interpolation=cv2.INTER_NEAREST)
+        io.write_image(photos / f"noise_{k}.png", noise)
+    with pytest.raises(colmap.SfmError, match="overlap"):
+        colmap.reconstruct(photos, tmp_path / "scene", progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["photos"]
+
+
+def test_too_few_registered_names_the_dropped_photos(scene, tmp_path, capsys):
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for v in range(5):
+        io.write_image(photos / f"view_{v:02d}.png", scene.images[v, 0])
+    for k in range(2):
+        io.write_image(photos / f"blank_{k}.png", np.full((H, W, 3), 60 * k, np.uint8))
+    args = ["--images", str(photos), "--out", str(tmp_path / "scene"), "--matcher", "sequential",
+            "--min-registered", "0.9"]
+    assert colmap.main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "only 5 of 7 images were registered" in err and "blank_0.png, blank_1.png" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["photos"]
