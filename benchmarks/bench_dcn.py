@@ -115,13 +115,7 @@ def _sample_projected_bwd(residuals, out_grad):
 
     _, corner_dots = jax.lax.scan(tap_corner_dots, (), taps)  # [9, 4, B, H, W]
     table_grad, _ = jax.lax.scan(scatter_tap, jnp.zeros(table.shape, jnp.float32), taps)
-    dot_00, dot_01, dot_10, dot_11 = jnp.moveaxis(corner_dots, 1, 0)  # each [9, B, H, W]
-    frac_y = sample_y - jnp.floor(sample_y)
-    frac_x = sample_x - jnp.floor(sample_x)
-    mask_grad = ((1 - frac_y) * ((1 - frac_x) * dot_00 + frac_x * dot_01)
-                 + frac_y * ((1 - frac_x) * dot_10 + frac_x * dot_11))
-    y_grad = mask * ((1 - frac_x) * (dot_10 - dot_00) + frac_x * (dot_11 - dot_01))
-    x_grad = mask * ((1 - frac_y) * (dot_01 - dot_00) + frac_y * (dot_11 - dot_10))
+    y_grad, x_grad, mask_grad = dcn.corner_dot_grads(corner_dots, sample_y, sample_x, mask)
     return table_grad.astype(table.dtype), y_grad, x_grad, mask_grad
 
 

@@ -44,7 +44,8 @@ How the fast version works (and why), see ``benchmarks/bench_dcn.py`` for the nu
   concurrently.
 
 Building blocks (public, shared with ``benchmarks/bench_dcn.py``'s variants):
-:func:`tap_sample_coordinates` (absolute tap coordinates), :func:`tap_major` (``[B, H, W, 9]``
+:func:`tap_sample_coordinates` (absolute tap coordinates), :func:`corner_dot_grads` (the
+coordinate and mask gradients of the backward passes), :func:`tap_major` (``[B, H, W, 9]``
 -> ``[9, B, H, W]``), :func:`corner_term` (one bilinear corner of one tap as table rows and
 weights), :func:`gather_rows` / :func:`scatter_add_rows` (row gather / in-place scatter-add of a
 2-D table), :func:`dot_last_axis`.
@@ -253,6 +254,26 @@ def _deform_rows_fwd(inputs_flat, kernel_rows, sample_y, sample_x, mask):
             (inputs_flat, kernel_rows, sample_y, sample_x, mask))
 
 
+def corner_dot_grads(corner_dots, sample_y, sample_x, mask):
+    """Gradients of the sampling coordinates and the mask from the corner dot products.
+
+    Args:
+      corner_dots: ``[9, 4, B, H, W]``: per tap and corner (:data:`CORNERS` order) the dot of
+        the output gradient with that corner's kernel-weighted value.
+      sample_y, sample_x, mask: ``[9, B, H, W]`` tap-major sampling coordinates and mask.
+    Returns:
+      ``(y_grad, x_grad, mask_grad)``, each ``[9, B, H, W]`` (bilinear interpolation's derivatives).
+    """
+    dot_00, dot_01, dot_10, dot_11 = jnp.moveaxis(corner_dots, 1, 0)  # each [9, B, H, W]
+    frac_y = sample_y - jnp.floor(sample_y)
+    frac_x = sample_x - jnp.floor(sample_x)
+    mask_grad = ((1 - frac_y) * ((1 - frac_x) * dot_00 + frac_x * dot_01)
+                 + frac_y * ((1 - frac_x) * dot_10 + frac_x * dot_11))
+    y_grad = mask * ((1 - frac_x) * (dot_10 - dot_00) + frac_x * (dot_11 - dot_01))
+    x_grad = mask * ((1 - frac_y) * (dot_01 - dot_00) + frac_y * (dot_11 - dot_10))
+    return y_grad, x_grad, mask_grad
+
+
 def _deform_rows_bwd(residuals, out_grad):
     """Table gradient by in-place scatter-add; coordinate / mask gradients from corner dots,
     one kernel row at a time (tables recomputed).
@@ -293,13 +314,7 @@ def _deform_rows_bwd(residuals, out_grad):
     inputs_grad, kernel_rows_grad = lax.scan(
         row_scatter, add_dependency(jnp.zeros(inputs_flat.shape, _F32), out_grad), kernel_row_ids)
     corner_dots = corner_dots.reshape(NUM_TAPS, len(CORNERS), *out_grad.shape[:-1])
-    dot_00, dot_01, dot_10, dot_11 = jnp.moveaxis(corner_dots, 1, 0)  # each [9, B, H, W]
-    frac_y = sample_y - jnp.floor(sample_y)
-    frac_x = sample_x - jnp.floor(sample_x)
-    mask_grad = ((1 - frac_y) * ((1 - frac_x) * dot_00 + frac_x * dot_01)
-                 + frac_y * ((1 - frac_x) * dot_10 + frac_x * dot_11))
-    y_grad = mask * ((1 - frac_x) * (dot_10 - dot_00) + frac_x * (dot_11 - dot_01))
-    x_grad = mask * ((1 - frac_y) * (dot_01 - dot_00) + frac_y * (dot_11 - dot_10))
+    y_grad, x_grad, mask_grad = corner_dot_grads(corner_dots, sample_y, sample_x, mask)
     return (inputs_grad.astype(inputs_flat.dtype), kernel_rows_grad.astype(kernel_rows.dtype),
             y_grad, x_grad, mask_grad)
 

@@ -103,18 +103,28 @@ def tiny_train_batch(height, width, views, depth_range=(400.0, 900.0), num_depth
 
     rng = np.random.default_rng(seed)
     batch = {"images": rng.uniform(size=(1, views, 3, height, width)).astype(np.float32),
-             "proj_matrices": {}, "depth": {}, "mask": {}}
+             "proj_matrices": sideways_rig(1, views, height, width), "depth": {}, "mask": {}}
     for stage, scale in ((1, 0.25), (2, 0.5), (3, 1.0)):
-        m = np.zeros((1, views, 2, 4, 4), np.float32)
+        h, w = int(height * scale), int(width * scale)
+        batch["depth"][f"stage{stage}"] = rng.uniform(*depth_range, size=(1, h, w)).astype(np.float32)
+        batch["mask"][f"stage{stage}"] = np.ones((1, h, w), np.float32)
+    batch["depth_values"] = np.linspace(*depth_range, num_depth, dtype=np.float32)[None]
+    return batch
+
+
+def sideways_rig(batch, views, height, width):
+    """``{stage: [batch, views, 2, 4, 4]}`` official-layout matrices of a rig whose view ``v``
+    sits 10 units along -x, focal = image width, principal point at the centre."""
+    import numpy as np
+
+    proj = {}
+    for stage, scale in ((1, 0.25), (2, 0.5), (3, 1.0)):
+        m = np.zeros((batch, views, 2, 4, 4), np.float32)
         for v in range(views):
             m[:, v, 0] = np.eye(4)
             m[:, v, 0, 0, 3] = -10.0 * v
             m[:, v, 1, :3, :3] = [[width * scale, 0, width * scale / 2],
                                   [0, width * scale, height * scale / 2], [0, 0, 1]]
             m[:, v, 1, 3, 3] = 1
-        h, w = int(height * scale), int(width * scale)
-        batch["proj_matrices"][f"stage{stage}"] = m
-        batch["depth"][f"stage{stage}"] = rng.uniform(*depth_range, size=(1, h, w)).astype(np.float32)
-        batch["mask"][f"stage{stage}"] = np.ones((1, h, w), np.float32)
-    batch["depth_values"] = np.linspace(*depth_range, num_depth, dtype=np.float32)[None]
-    return batch
+        proj[f"stage{stage}"] = m
+    return proj

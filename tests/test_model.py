@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import small_model_config
+from conftest import sideways_rig, small_model_config
 from ctmvs_jax.config import CTMVSNetConfig
 from ctmvs_jax.model import CTMVSNet, check_image_size
 
@@ -17,16 +17,7 @@ SMALL = small_model_config()
 def _inputs(batch, views, height, width, num_depth=32, seed=0):
     rng = np.random.default_rng(seed)
     images = rng.uniform(size=(batch, views, 3, height, width)).astype(np.float32)
-    proj = {}
-    for stage, scale in ((1, 0.25), (2, 0.5), (3, 1.0)):
-        m = np.zeros((batch, views, 2, 4, 4), np.float32)
-        for v in range(views):
-            m[:, v, 0] = np.eye(4)
-            m[:, v, 0, 0, 3] = -10.0 * v
-            m[:, v, 1, :3, :3] = [[width * scale, 0, width * scale / 2],
-                                  [0, width * scale, height * scale / 2], [0, 0, 1]]
-            m[:, v, 1, 3, 3] = 1
-        proj[f"stage{stage}"] = m
+    proj = sideways_rig(batch, views, height, width)
     depth_values = np.tile(np.linspace(400, 900, num_depth, dtype=np.float32), (batch, 1))
     return images, proj, depth_values
 
