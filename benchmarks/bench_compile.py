@@ -76,9 +76,12 @@ def child(program: str, views: int, height: int, width: int, cache: str, ops: st
         optim_config, loss_config = OptimConfig(), LossConfig(fm_weight=0.0)
         tx = T.make_optimizer(optim_config, 100)
         state = T.create_train_state(variables, tx)
-        fn = jax.jit(lambda s, b: T.train_step(
-            s, b, model=model, tx=tx, weights=T.loss_weights(loss_config),
-            schedule=T.learning_rate_schedule(optim_config, 100), axis_name=None)[1]["loss/total"])
+        # The new state is an output: returning only the loss would let XLA drop the backward
+        # pass and the update (the loss depends on the forward alone).
+        fn = jax.jit(lambda s, b: (lambda new_state, metrics: (new_state, metrics["loss/total"]))(
+            *T.train_step(s, b, model=model, tx=tx, weights=T.loss_weights(loss_config),
+                          schedule=T.learning_rate_schedule(optim_config, 100),
+                          axis_name=None)[:2]))
         args = (state, train_batch(*inputs))
     lowered_at = time.perf_counter()
     compiled = fn.lower(*args).compile()

@@ -143,6 +143,7 @@ def child_equality(spec: dict) -> dict:
     from bench_compile import train_batch
 
     from ctmvs_jax import train as T
+    from ctmvs_jax.config import LossConfig
     from ctmvs_jax.model import CTMVSNet
     from ctmvs_jax.weights import random_variables
 

@@ -1,9 +1,19 @@
 """Multi-host training on one machine: 2 processes on localhost (``jax.distributed`` with CPU
-collectives, 1 CPU device each) train exactly as one process on the same global batch, each
-reading its own shard, and write an orbax checkpoint together that both resume from.
+collectives, 1 CPU device each) train exactly as one process with 2 devices on the same global
+batch (bit for bit, across a checkpoint and a resume), each reading its own shard, and write an
+orbax checkpoint together that both resume from.
+
+The reference is one process with the same device count: data parallelism sums gradients and
+BatchNorm statistics in another order than one device with the whole batch, and that rounding
+difference grows. Measured 2026-12-16 (this file's settings): one device with the batch of 2
+gives the same losses for steps 1 and 2 (to 3e-7), then 11.4572 vs 11.4056 at step 3, and one
+process with 2 devices gives exactly the two hosts' 11.4056. What grows it: Adam normalises the
+noise-level gradients of biases that BatchNorm cancels (the DCN biases of the feature heads,
+whose true gradient is zero) into full-size steps, and stages 2-3 place their hypotheses around
+the previous stage's depth, so rounding moves pixels between hypothesis bins.
 
 Select with ``-k multiprocess``. Every run is a fresh subprocess (the test process keeps its own
-JAX); the two hosts and the single-process reference run at the same time.
+JAX); the two hosts and both one-process references run at the same time.
 """
 
 import json
@@ -19,15 +29,14 @@ import pytest
 from conftest import REPO_ROOT
 from ctmvs_jax.data import layouts, synthetic
 
-# Not in the default run (pyproject's addopts deselect the marker): 7.5 minutes of compilation on
-# 2 cores, and test_multiprocess_training_equals_single_process fails at the first step after the
-# resume (0.45 % loss difference, measured 2026-12-16; issue 12). Run: pytest -m multiprocess tests
+# Not in the default run (pyproject's addopts deselect the marker): about 10 minutes of
+# compilation on 2 cores. Run: pytest -m multiprocess tests
 pytestmark = pytest.mark.multiprocess
 
 SIZE, VIEWS, GLOBAL_BATCH, STEPS_BEFORE, STEPS_AFTER = 64, 2, 2, 2, 3
 TIMEOUT_S = 3000  # each process compiles an initialiser, a train step and an eval step
 
-# One host (or the single-process reference): shard digests, 2 steps + checkpoint, then resume
+# One host (or a one-process reference): shard digests, 2 steps + checkpoint, then resume
 # from that checkpoint for a third step; writes its results as JSON and the final params as npz.
 WORKER = textwrap.dedent("""
     import dataclasses, json, sys
@@ -73,6 +82,8 @@ WORKER = textwrap.dedent("""
                    "shards": shards,
                    "losses": [float(m["loss/total"]) for _, m in first["train_history"]]
                              + [float(m["loss/total"]) for _, m in resumed["train_history"]],
+                   "grad_norms": [float(m["grad_norm"]) for _, m in first["train_history"]]
+                                 + [float(m["grad_norm"]) for _, m in resumed["train_history"]],
                    "iterations": [first["iteration"], resumed["iteration"]]}, f)
 """) % dict(views=VIEWS, size=SIZE, batch=GLOBAL_BATCH, before=STEPS_BEFORE, after=STEPS_AFTER)
 
@@ -85,7 +96,8 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """``{"single": result, "hosts": [result 0, result 1]}`` with each run's params."""
+    """``{"single": 1 process x 1 device, "local2": 1 process x 2 devices, "hosts": [result 0,
+    result 1]}`` with each run's params."""
     tmp = tmp_path_factory.mktemp("multiprocess")
     scenes = synthetic.generate_scenes(2, seed=20, height=SIZE, width=SIZE, num_views=5)
     root = layouts.write_dtu_train_layout(tmp / "data", scenes)
@@ -93,14 +105,16 @@ def runs(tmp_path_factory):
     script.write_text(WORKER)
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(REPO_ROOT),
            "XLA_FLAGS": "", "JAX_DEFAULT_MATMUL_PRECISION": "highest"}
+    two_devices = {**env, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
     port = _free_port()
     jobs = {
-        "single": [str(script), str(port), "0", "1", str(root), str(tmp / "single"),
-                   str(tmp / "single_out")],
+        **{name: [str(script), str(port), "0", "1", str(root), str(tmp / name),
+                  str(tmp / f"{name}_out")] for name in ("single", "local2")},
         **{f"host{i}": [str(script), str(port), str(i), "2", str(root), str(tmp / "multi"),
                         str(tmp / f"host{i}_out")] for i in range(2)},
     }
-    procs = {name: subprocess.Popen([sys.executable, *args], env=env, cwd=tmp,
+    procs = {name: subprocess.Popen([sys.executable, *args],
+                                    env=two_devices if name == "local2" else env, cwd=tmp,
                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
              for name, args in jobs.items()}
     try:
@@ -117,11 +131,13 @@ def runs(tmp_path_factory):
         with np.load(args[-1] + ".npz") as npz:
             result["params"] = {k: npz[k] for k in npz.files}
         out[name] = result
-    return {"single": out["single"], "hosts": [out["host0"], out["host1"]], "dir": tmp}
+    return {"single": out["single"], "local2": out["local2"], "hosts": [out["host0"], out["host1"]],
+            "dir": tmp}
 
 
 def test_multiprocess_topology(runs):
     assert (runs["single"]["processes"], runs["single"]["devices"]) == (1, 1)
+    assert (runs["local2"]["processes"], runs["local2"]["devices"]) == (1, 2)
     for host in runs["hosts"]:
         assert (host["processes"], host["devices"]) == (2, 2)
 
@@ -137,21 +153,28 @@ def test_multiprocess_hosts_read_their_own_shards(runs):
         np.testing.assert_allclose([host0[step][0], host1[step][0]], batch, rtol=1e-6)
 
 
-def test_multiprocess_training_equals_single_process(runs):
-    """Same losses at every step and the same parameters after 2 steps, a checkpoint, a resume
-    and a third step (synchronised BatchNorm and averaged gradients = one device's batch)."""
-    single, hosts = runs["single"], runs["hosts"]
-    assert single["iterations"] == [STEPS_BEFORE, STEPS_AFTER]
+def test_multiprocess_training_equals_one_process(runs):
+    """Bit for bit the losses of every step and the parameters after 2 steps, a checkpoint, a
+    resume and a third step of one process with the same 2 devices (synchronised BatchNorm and
+    averaged gradients over hosts = over local devices); the two hosts hold identical replicas."""
+    local, hosts = runs["local2"], runs["hosts"]
+    assert local["iterations"] == [STEPS_BEFORE, STEPS_AFTER]
     for host in hosts:
         assert host["iterations"] == [STEPS_BEFORE, STEPS_AFTER]
         assert len(host["losses"]) == STEPS_AFTER
-        np.testing.assert_allclose(host["losses"], single["losses"], rtol=1e-4)
-        assert host["params"].keys() == single["params"].keys()
-        for key, value in single["params"].items():
-            np.testing.assert_allclose(host["params"][key], value, rtol=1e-4, atol=1e-6,
-                                       err_msg=key)
-    for key in single["params"]:  # the two hosts hold bit-identical replicas
-        np.testing.assert_array_equal(hosts[0]["params"][key], hosts[1]["params"][key])
+        assert host["losses"] == local["losses"]
+        assert host["params"].keys() == local["params"].keys()
+        for key, value in local["params"].items():
+            np.testing.assert_array_equal(host["params"][key], value, err_msg=key)
+
+
+def test_multiprocess_first_steps_equal_one_device(runs):
+    """The same global batch on one device: the same losses until the data-parallel rounding
+    has had a step to grow (see the module docstring), and the same gradient norm at step 1."""
+    single, hosts = runs["single"], runs["hosts"]
+    np.testing.assert_allclose(hosts[0]["losses"][:STEPS_BEFORE], single["losses"][:STEPS_BEFORE],
+                               rtol=1e-5)
+    np.testing.assert_allclose(hosts[0]["grad_norms"][0], single["grad_norms"][0], rtol=1e-5)
 
 
 def test_multiprocess_checkpoint_written_by_both_and_resumed(runs):
