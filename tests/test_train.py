@@ -429,6 +429,17 @@ def test_the_best_checkpoint_survives_a_restart(tmp_path):
     assert T.Checkpoints(tmp_path, keep=1).steps() == [1, 4]
 
 
+def test_an_epoch_end_checkpoint_keeps_its_validation_metrics(data_root, setup, tmp_path):
+    """``checkpoint_every`` = the epoch length (the synthetic preset): the epoch-end step is saved
+    once, with the validation metrics that the best-of retention ranks by."""
+    steps = setup.train_pipe.steps_per_epoch
+    config = make_config(data_root, epochs=1, checkpoint_every=steps, image_every=0)
+    T.train_and_evaluate(config, tmp_path, progress=False, setup=_reused(setup, steps))
+    step_dir = tmp_path / "checkpoints" / str(steps)
+    assert sorted(p.name for p in step_dir.iterdir() if p.is_dir()) == ["meta", "metrics", "state"]
+    assert T.BEST_METRIC in json.loads((step_dir / "metrics" / "metrics").read_text())
+
+
 # ------------------------------------------------------------------------------ recovery and stops
 
 def _reused(setup, total: int) -> T.TrainingSetup:

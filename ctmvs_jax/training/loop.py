@@ -266,7 +266,10 @@ def train_and_evaluate(config: Config, workdir: str | os.PathLike, *, resume: bo
                     if tcfg.image_every and iteration % tcfg.image_every == 0:
                         writer.images(iteration, {f"train/{k}": v for k, v in sample_images(
                             batch, np.asarray(preview)).items()})
-                    if tcfg.checkpoint_every and iteration % tcfg.checkpoint_every == 0:
+                    # An epoch's end is saved below, with its validation metrics (a save
+                    # without them here first would hide the step from the best-of retention).
+                    if (tcfg.checkpoint_every and iteration % tcfg.checkpoint_every == 0
+                            and train_pipe.state()["step"] != 0):
                         save(state, iteration)
                     if on_step is not None:
                         on_step(iteration)
