@@ -78,10 +78,13 @@ def child(program: str, views: int, height: int, width: int, cache: str, ops: st
         state = T.create_train_state(variables, tx)
         # The new state is an output: returning only the loss would let XLA drop the backward
         # pass and the update (the loss depends on the forward alone).
-        fn = jax.jit(lambda s, b: (lambda new_state, metrics: (new_state, metrics["loss/total"]))(
-            *T.train_step(s, b, model=model, tx=tx, weights=T.loss_weights(loss_config),
-                          schedule=T.learning_rate_schedule(optim_config, 100),
-                          axis_name=None)[:2]))
+        def step(s, b):
+            new_state, metrics, _ = T.train_step(
+                s, b, model=model, tx=tx, weights=T.loss_weights(loss_config),
+                schedule=T.learning_rate_schedule(optim_config, 100), axis_name=None)
+            return new_state, metrics["loss/total"]
+
+        fn = jax.jit(step)
         args = (state, train_batch(*inputs))
     lowered_at = time.perf_counter()
     compiled = fn.lower(*args).compile()

@@ -39,6 +39,13 @@ def test_values_are_parsed_by_annotation():
     assert config.eval.tnt_tau == 0.5
 
 
+def _refused_in_one_line(item: str, error: type, message: str) -> None:
+    """``--set item`` on the dtu preset raises ``error`` with ``message`` on one line."""
+    with pytest.raises(error) as err:
+        apply_overrides(get_preset("dtu"), [item])
+    assert message in str(err.value) and "\n" not in str(err.value)
+
+
 @pytest.mark.parametrize("item, message", [
     ("train.nonsense=1", "TrainConfig has no field 'nonsense' (fields: epochs, "),
     ("fusion.nope=1", "FusionConfig has no field 'nope' (fields: method, conf_threshold"),
@@ -51,9 +58,7 @@ def test_values_are_parsed_by_annotation():
     ("model.amt_layers=(('self','crosss'),)", "expected tuple[tuple[Literal['self', 'cross']"),
 ])
 def test_unknown_keys_and_wrong_types_are_named(item, message):
-    with pytest.raises(OverrideError) as err:
-        apply_overrides(get_preset("dtu"), [item])
-    assert message in str(err.value) and "\n" not in str(err.value)
+    _refused_in_one_line(item, OverrideError, message)
 
 
 @pytest.mark.parametrize("item, message", [
@@ -70,9 +75,7 @@ def test_unknown_keys_and_wrong_types_are_named(item, message):
     ("fusion.method=fusibile", "fusion.method='fusibile'"),
 ])
 def test_values_out_of_range_are_refused_in_one_line(item, message):
-    with pytest.raises(ValueError) as err:
-        apply_overrides(get_preset("dtu"), [item])
-    assert message in str(err.value) and "\n" not in str(err.value)
+    _refused_in_one_line(item, ValueError, message)
 
 
 def test_every_field_is_documented_and_listed_by_help():
