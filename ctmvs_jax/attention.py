@@ -152,20 +152,21 @@ class AMTStage(nn.Module):
         tokens = tokens.reshape(batch, views, height * width, self.embed_dim)
         layers = [EncoderLayer(self.embed_dim, self.num_heads, self.ffn_ratio, self.layer_norm_eps,
                                self.dtype, name=f"layers_{i}") for i in range(len(self.layer_kinds))]
-        ref = tokens[:, 0]
-        src = tokens[:, 1:].reshape(batch * (views - 1), height * width, self.embed_dim)
-        repeat = lambda t: jnp.repeat(t, views - 1, axis=0)  # [B, L, E] -> [B*(V-1), L, E]
+        # Rows [0, B) of ``x`` are the reference views, rows [B, B*V) the source views (view-major
+        # after the reference). A self layer runs on all rows at once: attention, LayerNorm and
+        # MLP act per sequence, so it is the official's two calls (ref, then src) in one.
+        x = jnp.concatenate([tokens[:, 0], jnp.moveaxis(tokens[:, 1:], 0, 1).reshape(
+            (views - 1) * batch, height * width, self.embed_dim)])
         first_self_ref = None
         for layer, kind in zip(layers, self.layer_kinds):
             if kind == "self":
-                ref = layer(ref, ref)
+                x = layer(x, x)
                 if first_self_ref is None:
-                    first_self_ref = ref
-                src = layer(src, src)
-            else:
-                src = layer(src, repeat(first_self_ref))
-        src = src.reshape(batch, views - 1, height * width, self.embed_dim)
-        out = jnp.concatenate([ref[:, None], src], axis=1)
+                    first_self_ref = x[:batch]
+            else:  # source rows attend to the reference's first self-layer output
+                ref_rows = jnp.tile(first_self_ref, (views - 1, 1, 1))
+                x = x.at[batch:].set(layer(x[batch:], ref_rows))
+        out = jnp.moveaxis(x.reshape(views, batch, height * width, self.embed_dim), 0, 1)
         return out.reshape(batch, views, height, width, self.embed_dim)
 
 

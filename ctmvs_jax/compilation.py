@@ -1,8 +1,8 @@
 """JAX's persistent compilation cache for the CLIs, the demo and the notebook.
 
-A forward compiles in 16-28 s and a train step in 90-100 s on XLA:CPU; with the cache warm a
-second process loads the compiled executables from disk instead (see
-``benchmarks/bench_compile.py`` for the measured first-run / second-run times).
+A forward (N=3, 128x160) compiles in about 9 s and a train step in about 52 s on a quiet
+2-core XLA:CPU; with the cache warm a second process loads the compiled executables from disk
+instead (see ``benchmarks/bench_compile.py`` for the measured first-run / second-run times).
 
 Call :func:`enable_compilation_cache` once, before the first compilation::
 

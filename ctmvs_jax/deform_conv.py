@@ -53,6 +53,8 @@ weights), :func:`gather_rows` / :func:`scatter_add_rows` (row gather / in-place 
 
 from __future__ import annotations
 
+import functools
+import operator
 from typing import Any
 
 import flax.linen as nn
@@ -150,35 +152,30 @@ def deform_conv2d_reference(
 # ----------------------------------------------------------------------------- fast version
 
 
-def corner_term(sample_y, sample_x, tap, row_step, col_step, table_taps=NUM_TAPS,
-                 table_tap=None):
+def corner_term(y, x, tap_slot, row_step, col_step, table_taps=NUM_TAPS):
     """One bilinear corner of one tap, as rows of the projected table.
 
     Args:
-      sample_y, sample_x: ``[9, B, H, W]`` float32 sampling coordinates (tap-major).
-      tap: the tap ``k``; row_step, col_step: the corner (0 or 1 each). Python ints or int32
-        scalars (traced inside loops).
+      y, x: ``[B, H, W]`` float32 sampling coordinates of the tap.
+      tap_slot: the tap's slot in the table's rows: the tap ``k`` for a table of all 9 taps
+        (``table_taps=9``), its kernel column for a table of one kernel row (``table_taps=3``).
+      row_step, col_step: the corner (0 or 1 each), Python ints.
 
     Returns:
-      ``(rows, inside, weight)``, each ``[B, H, W]``: the int32 table row ``pixel * 9 + tap`` of
-      the corner (clamped into the image), whether the corner lies in the image, and its
-      float32 bilinear weight (ignoring ``inside``). With ``table_taps``/``table_tap`` the
-      table holds ``table_taps`` taps per pixel and the corner's row is
-      ``pixel * table_taps + table_tap`` (a table of one kernel row: 3 taps).
+      ``(rows, inside, weight)``, each ``[B, H, W]``: the int32 table row
+      ``pixel * table_taps + tap_slot`` of the corner (clamped into the image), whether the
+      corner lies in the image, and its float32 bilinear weight (ignoring ``inside``).
     """
-    _, batch, height, width = sample_y.shape
-    y, x = sample_y[tap], sample_x[tap]
+    batch, height, width = y.shape
     y_low, x_low = jnp.floor(y), jnp.floor(x)
     frac_y, frac_x = y - y_low, x - x_low
     corner_y, corner_x = y_low + row_step, x_low + col_step
     pixel_row = jnp.clip(corner_y, 0, height - 1).astype(jnp.int32)
     pixel_col = jnp.clip(corner_x, 0, width - 1).astype(jnp.int32)
     pixel_base = (jnp.arange(batch, dtype=jnp.int32) * (height * width))[:, None, None]
-    rows = (pixel_base + pixel_row * width + pixel_col) * table_taps + (
-        tap if table_tap is None else table_tap)
+    rows = (pixel_base + pixel_row * width + pixel_col) * table_taps + tap_slot
     inside = (corner_y >= 0) & (corner_y <= height - 1) & (corner_x >= 0) & (corner_x <= width - 1)
-    weight = (jnp.where(row_step == 1, frac_y, 1.0 - frac_y)
-              * jnp.where(col_step == 1, frac_x, 1.0 - frac_x))
+    weight = (frac_y if row_step else 1.0 - frac_y) * (frac_x if col_step else 1.0 - frac_x)
     return rows, inside, weight
 
 
@@ -198,24 +195,44 @@ def scatter_add_rows(table, rows, updates):
                            mode=lax.GatherScatterMode.PROMISE_IN_BOUNDS)
 
 
+def split_last_axis(x):
+    """``x`` ``[..., C]`` -> its ``C`` columns, each ``[..., 1]`` (one ``lax.split``)."""
+    return lax.split(x, (1,) * x.shape[-1], axis=x.ndim - 1)
+
+
 def dot_last_axis(a, b):
-    """``sum(a * b, -1)`` written as explicit adds, so that a gather in ``a`` stays fused."""
-    return sum(a[..., i] * b[..., i] for i in range(a.shape[-1]))
+    """``sum(a * b, -1)`` written as explicit adds, so that a gather in ``a`` stays fused.
+
+    ``b``: an array like ``a`` or its :func:`split_last_axis` columns (split once, reused).
+    The columns come from one ``split`` each (not ``C`` index ops): the same HLO in a third
+    of the traced equations (this sum is most of the train step's jaxpr)."""
+    b_columns = split_last_axis(b) if hasattr(b, "shape") else b
+    terms = [a_col * b_col for a_col, b_col in zip(split_last_axis(a), b_columns)]
+    return functools.reduce(operator.add, terms)[..., 0]
 
 
-def _row_table(inputs_flat, kernel_rows, kernel_row):
-    """Projections of one kernel row's 3 taps: ``[B*H*W*3, C_out]``, row ``pixel * 3 + kx``."""
-    return jnp.dot(inputs_flat, kernel_rows[kernel_row]).reshape(-1, kernel_rows.shape[-1] // KERNEL_SIZE)
+def _row_table(inputs_flat, row_kernel):
+    """Projections of one kernel row's 3 taps: ``[B*H*W*3, C_out]``, row ``pixel * 3 + kx``.
+
+    ``row_kernel``: ``[C_in, 3*C_out]``, one kernel row of ``kernel_rows``."""
+    return jnp.dot(inputs_flat, row_kernel).reshape(-1, row_kernel.shape[-1] // KERNEL_SIZE)
 
 
-def _row_corners(sample_y, sample_x, kernel_row):
-    """``(kernel_col, rows, inside, weight, corner)`` for the 12 (tap, corner) terms of a row."""
+def _kernel_rows_major(per_tap):
+    """``[9, B, H, W]`` -> ``[3, 3, B, H, W]`` (kernel row, kernel column): a scan over the
+    kernel rows gets each row's 3 taps as its ``xs``, indexed statically in the loop body."""
+    return per_tap.reshape(KERNEL_SIZE, KERNEL_SIZE, *per_tap.shape[1:])
+
+
+def _row_corners(row_y, row_x):
+    """``(kernel_col, rows, inside, weight)`` for the 12 (tap, corner) terms of a kernel row.
+
+    ``row_y, row_x``: ``[3, B, H, W]``, the row's 3 taps; ``rows`` index the row's table."""
     for kernel_col in range(KERNEL_SIZE):
-        tap = kernel_row * KERNEL_SIZE + kernel_col
-        for corner, (row_step, col_step) in enumerate(CORNERS):
-            rows, inside, weight = corner_term(sample_y, sample_x, tap, row_step, col_step,
-                                                table_taps=KERNEL_SIZE, table_tap=kernel_col)
-            yield tap, rows, inside, weight, corner
+        for row_step, col_step in CORNERS:
+            rows, inside, weight = corner_term(row_y[kernel_col], row_x[kernel_col], kernel_col,
+                                                row_step, col_step, table_taps=KERNEL_SIZE)
+            yield kernel_col, rows, inside, weight
 
 
 @jax.custom_vjp
@@ -237,15 +254,17 @@ def _deform_rows(inputs_flat, kernel_rows, sample_y, sample_x, mask):
     _, batch, height, width = sample_y.shape
     out_channels = kernel_rows.shape[-1] // KERNEL_SIZE
 
-    def add_kernel_row(out, kernel_row):
-        table = _row_table(inputs_flat, kernel_rows, kernel_row)
-        for tap, rows, inside, weight, _ in _row_corners(sample_y, sample_x, kernel_row):
-            corner_weight = jnp.where(inside, weight * mask[tap], 0.0)
+    def add_kernel_row(out, row):
+        row_kernel, row_y, row_x, row_mask = row
+        table = _row_table(inputs_flat, row_kernel)
+        for kernel_col, rows, inside, weight in _row_corners(row_y, row_x):
+            corner_weight = jnp.where(inside, weight * row_mask[kernel_col], 0.0)
             out = out + gather_rows(table, rows).astype(_F32) * corner_weight[..., None]
         return out, None
 
     out = jnp.zeros((batch, height, width, out_channels), _F32)
-    out, _ = lax.scan(add_kernel_row, out, jnp.arange(KERNEL_SIZE, dtype=jnp.int32))
+    rows_major = tuple(map(_kernel_rows_major, (sample_y, sample_x, mask)))
+    out, _ = lax.scan(add_kernel_row, out, (kernel_rows, *rows_major))
     return out
 
 
@@ -288,31 +307,39 @@ def _deform_rows_bwd(residuals, out_grad):
     inputs_flat, kernel_rows, sample_y, sample_x, mask = residuals
     out_grad = out_grad.astype(_F32)
     kernel_row_ids = jnp.arange(KERNEL_SIZE, dtype=jnp.int32)
+    rows_major = tuple(map(_kernel_rows_major, (sample_y, sample_x, mask)))
 
-    def row_corner_dots(all_dots, kernel_row):
-        table = _row_table(inputs_flat, kernel_rows, kernel_row)
-        dots = [jnp.where(inside, dot_last_axis(gather_rows(table, rows).astype(_F32), out_grad), 0.0)
-                for _, rows, inside, _, _ in _row_corners(sample_y, sample_x, kernel_row)]
+    def row_corner_dots(all_dots, row):
+        kernel_row, row_kernel, row_y, row_x, _ = row
+        grad_columns = split_last_axis(out_grad)  # once for the row's 12 corners
+        table = _row_table(inputs_flat, row_kernel)
+        corners = _row_corners(row_y, row_x)
+        dots = [jnp.where(inside, dot_last_axis(gather_rows(table, rows).astype(_F32),
+                                                grad_columns), 0.0)
+                for _, rows, inside, _ in corners]
         dots = jnp.stack(dots).reshape(KERNEL_SIZE, len(CORNERS), *out_grad.shape[:-1])
         return lax.dynamic_update_index_in_dim(all_dots, dots, kernel_row, 0), None
 
-    def row_scatter(inputs_grad, kernel_row):
+    def row_scatter(inputs_grad, row):
+        row_kernel, row_y, row_x, row_mask = row
         table_shape = (inputs_flat.shape[0] * KERNEL_SIZE, out_grad.shape[-1])
         table_grad = jnp.zeros(table_shape, _F32)
-        for tap, rows, inside, weight, _ in _row_corners(sample_y, sample_x, kernel_row):
-            updates = jnp.where(inside, weight * mask[tap], 0.0)[..., None] * out_grad
+        for kernel_col, rows, inside, weight in _row_corners(row_y, row_x):
+            updates = jnp.where(inside, weight * row_mask[kernel_col], 0.0)[..., None] * out_grad
             table_grad = scatter_add_rows(table_grad, rows, updates)
         table_grad = table_grad.reshape(inputs_flat.shape[0], -1).astype(inputs_flat.dtype)
-        inputs_grad = inputs_grad + jnp.dot(table_grad, kernel_rows[kernel_row].T).astype(_F32)
+        inputs_grad = inputs_grad + jnp.dot(table_grad, row_kernel.T).astype(_F32)
         return inputs_grad, jnp.dot(inputs_flat.T, table_grad)
 
     # The loops' full-size buffers are created from ``out_grad`` (add_dependency) so that XLA
     # cannot allocate them early, while the backward passes of later layers still run.
     dots_init = add_dependency(
         jnp.zeros((KERNEL_SIZE, KERNEL_SIZE, len(CORNERS)) + out_grad.shape[:-1], _F32), out_grad)
-    corner_dots, _ = lax.scan(row_corner_dots, dots_init, kernel_row_ids)  # [3, 3, 4, B, H, W]
+    corner_dots, _ = lax.scan(row_corner_dots, dots_init,
+                              (kernel_row_ids, kernel_rows, *rows_major))  # [3, 3, 4, B, H, W]
     inputs_grad, kernel_rows_grad = lax.scan(
-        row_scatter, add_dependency(jnp.zeros(inputs_flat.shape, _F32), out_grad), kernel_row_ids)
+        row_scatter, add_dependency(jnp.zeros(inputs_flat.shape, _F32), out_grad),
+        (kernel_rows, *rows_major))
     corner_dots = corner_dots.reshape(NUM_TAPS, len(CORNERS), *out_grad.shape[:-1])
     y_grad, x_grad, mask_grad = corner_dot_grads(corner_dots, sample_y, sample_x, mask)
     return (inputs_grad.astype(inputs_flat.dtype), kernel_rows_grad.astype(kernel_rows.dtype),
@@ -341,7 +368,8 @@ def _deform_gathers(inputs, kernel, sample_y, sample_x, mask):
     out = 0.0
     for tap in range(NUM_TAPS):
         for row_step, col_step in CORNERS:
-            rows, inside, weight = corner_term(sample_y, sample_x, tap, row_step, col_step)
+            rows, inside, weight = corner_term(sample_y[tap], sample_x[tap], tap, row_step,
+                                               col_step)
             corner_weight = jnp.where(inside, weight * mask[tap], 0.0)
             out = out + gather_rows(table, rows).astype(_F32) * corner_weight[..., None]
     return out

@@ -191,3 +191,31 @@ def test_module_bfloat16_is_close_to_float32():
 
     grads = jax.jit(jax.grad(lambda p: jnp.sum(module16.apply({"params": p}, inputs).astype(jnp.float32))))(params)
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grads))
+
+
+def _equation_count(jaxpr) -> int:
+    """Equations of a jaxpr, counting those of its sub-jaxprs (scan bodies, custom VJPs, ...)."""
+    count = 0
+    for eqn in jaxpr.eqns:
+        count += 1
+        for param in eqn.params.values():
+            inner = getattr(param, "jaxpr", param)
+            inner = getattr(inner, "jaxpr", inner)
+            if hasattr(inner, "eqns"):
+                count += _equation_count(inner)
+    return count
+
+
+def test_the_traced_backward_stays_small():
+    """Compile time guard: the loops index each kernel row's taps statically (a traced tap index
+    added ~50 bounds-arithmetic equations per corner) and the corner sums take their columns
+    with one split. With 32 output channels the value-and-gradient jaxpr had 5,594 equations
+    before, 2,693 after (jax 0.10); the bound leaves room for other jax versions."""
+    in_channels, out_channels = 32, 32
+    args = (jnp.ones((1, 8, 8, in_channels)), jnp.zeros((1, 8, 8, OFFSET_CHANNELS)),
+            jnp.ones((1, 8, 8, NUM_TAPS)), jnp.ones((3, 3, in_channels, out_channels)))
+    loss = lambda *a: jnp.sum(deform_conv2d(*a))  # noqa: E731
+    forward = _equation_count(jax.make_jaxpr(loss)(*args).jaxpr)
+    backward = _equation_count(jax.make_jaxpr(jax.grad(loss, argnums=(0, 1, 2, 3)))(*args).jaxpr)
+    assert forward < 900, forward
+    assert backward < 3600, backward

@@ -99,8 +99,10 @@ def train_step(state: TrainState, batch: Mapping, *, model: CTMVSNet,
         metrics = jax.lax.pmean(metrics, axis_name)
     grad_norm = optax.tree.norm(grads)
     finite = jnp.isfinite(metrics["loss/total"]) & jnp.isfinite(grad_norm)
-    updated = state.apply_gradients(grads, tx, new_stats)
-    new_state = jax.tree.map(lambda new, old: jnp.where(finite, new, old), updated, state)
+    # A branch, not a select per leaf: the update's ~1,100 per-leaf select kernels cost XLA:CPU
+    # seconds of compile time; the skipped branch returns the state as it was.
+    new_state = jax.lax.cond(finite, lambda s: s.apply_gradients(grads, tx, new_stats),
+                             lambda s: s, state)
     new_state = new_state.replace(skipped_steps=state.skipped_steps + (~finite).astype(jnp.int32))
     metrics.update(grad_norm=grad_norm, lr=schedule(state.step), finite=finite.astype(jnp.float32))
     return new_state, metrics, outputs["depth"]
