@@ -83,7 +83,9 @@ def photos(scene, tmp_path_factory):
 @pytest.fixture(scope="module")
 def sfm(photos, tmp_path_factory):
     out = tmp_path_factory.mktemp("scenes") / "scan1"
-    return colmap.reconstruct(photos, out, progress=False)
+    # One thread: COLMAP's multi-threaded matching and mapping are not deterministic, and under
+    # load (the suite runs two workers) a run kept 54 % of the GT pixels in the fusion test below.
+    return colmap.reconstruct(photos, out, progress=False, num_threads=1)
 
 
 @pytest.fixture(scope="module")
