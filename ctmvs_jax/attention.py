@@ -157,15 +157,14 @@ class AMTStage(nn.Module):
         # MLP act per sequence, so it is the official's two calls (ref, then src) in one.
         x = jnp.concatenate([tokens[:, 0], jnp.moveaxis(tokens[:, 1:], 0, 1).reshape(
             (views - 1) * batch, height * width, self.embed_dim)])
-        first_self_ref = None
+        first_self_ref = None  # the reference's first self-layer output, once per source row
         for layer, kind in zip(layers, self.layer_kinds):
             if kind == "self":
                 x = layer(x, x)
                 if first_self_ref is None:
-                    first_self_ref = x[:batch]
+                    first_self_ref = jnp.tile(x[:batch], (views - 1, 1, 1))
             else:  # source rows attend to the reference's first self-layer output
-                ref_rows = jnp.tile(first_self_ref, (views - 1, 1, 1))
-                x = x.at[batch:].set(layer(x[batch:], ref_rows))
+                x = x.at[batch:].set(layer(x[batch:], first_self_ref))
         out = jnp.moveaxis(x.reshape(views, batch, height * width, self.embed_dim), 0, 1)
         return out.reshape(batch, views, height, width, self.embed_dim)
 
