@@ -35,6 +35,10 @@ import time
 from bench_common import peak_memory_gb, reset_peak_rss, synthetic_inputs  # benchmarks/ is on sys.path
 
 CONFIGS = {
+    # The synthetic recipe's candidate training sizes (README, "A recipe that learns on a CPU").
+    "3-64-96": (3, 64, 96),
+    "3-96-128": (3, 96, 128),
+    "5-64-96": (5, 64, 96),
     "3-128-160": (3, 128, 160),
     "5-256-320": (5, 256, 320),
     "5-512-640": (5, 512, 640),

@@ -86,17 +86,19 @@ def conv_nd(x: jax.Array, kernel: jax.Array, strides: Sequence[int],
     return _xla_conv(x, kernel, strides, padding)
 
 
-def _with_scheduled_vjp(forward, kernel_grad=None, schedule=True):
+def _with_scheduled_vjp(forward, kernel_grad=None, schedule=True, backward_form=None):
     """``forward(x, kernel, *static)`` with a hand-written VJP that keeps only ``x`` and
     ``kernel`` and recomputes what it needs in the backward pass; with ``schedule`` it also
     orders XLA's schedule (:func:`add_dependency`): the recomputation waits for the output
     gradient and the input gradient waits for the kernel gradient.
 
     ``kernel_grad(x, out_grad, kernel, *static)`` computes the kernel gradient; without it,
-    autodiff of ``forward`` gives both gradients. The result is called as
-    ``wrapped(x, kernel, static)`` with ``static`` a hashable tuple.
+    autodiff of ``backward_form`` (an equal function whose autodiff is faster; default
+    ``forward``) gives both gradients. The result is called as ``wrapped(x, kernel, static)``
+    with ``static`` a hashable tuple.
     """
     depend = add_dependency if schedule else (lambda value, *deps: value)
+    backward_form = backward_form or forward
 
     @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
     def wrapped(x, kernel, static):
@@ -109,7 +111,7 @@ def _with_scheduled_vjp(forward, kernel_grad=None, schedule=True):
         x, kernel = residuals
         x = depend(x, out_grad)  # recompute here, not in (or merged with) the forward
         if kernel_grad is None:
-            _, vjp = jax.vjp(lambda x, k: forward(x, k, *static), x, kernel)
+            _, vjp = jax.vjp(lambda x, k: backward_form(x, k, *static), x, kernel)
             x_grad, k_grad = vjp(out_grad)
         else:
             _, vjp = jax.vjp(lambda x: forward(x, kernel, *static), x)
@@ -190,23 +192,13 @@ def conv2d_kernel_grad(x: jax.Array, out_grad: jax.Array, kernel_size: Sequence[
     return taps.reshape(kernel_h, kernel_w, in_channels, out_channels)
 
 
-def _conv3d_depth_folded(x: jax.Array, kernel: jax.Array, strides: Sequence[int],
+def _conv3d_input_folded(x: jax.Array, kernel: jax.Array, strides: Sequence[int],
                          padding: Sequence[tuple[int, int]]) -> jax.Array:
-    """3D convolution computed as one 2D convolution over (H, W) with the depth taps folded
-    into the channels.
-
-    The ``k_d`` depth-shifted (and depth-strided) copies of the input are concatenated along the
-    channels and the batch absorbs the output depth: ``[B, D, H, W, C] -> [B*D', H, W, k_d*C]``,
-    then a 2D conv with the kernel reshaped to ``[k_h, k_w, k_d*C, C_out]``. Same sums, same
-    result (up to summation order) as ``conv_nd``. With CT-MVSNet's small channel counts
-    (8-64) XLA's CPU backend runs this ~8-10x faster than its 3D convolution, forward and
-    backward; it costs ``k_d`` times the input's memory.
-
-    Args:
-      x: ``[B, D, H, W, C]``; kernel: ``[k_d, k_h, k_w, C, C_out]``.
-    Returns:
-      ``[B, D', H', W', C_out]``.
-    """
+    """3D convolution as one 2D convolution over (H, W) with the depth taps folded into the
+    input channels: the ``k_d`` depth-shifted (and depth-strided) copies of the input are
+    concatenated along the channels and the batch absorbs the output depth,
+    ``[B, D, H, W, C] -> [B*D', H, W, k_d*C]``, then a 2D conv with the kernel reshaped to
+    ``[k_h, k_w, k_d*C, C_out]``. Costs ``k_d`` times the input's memory."""
     batch, depth, height, width, channels = x.shape
     kd, kh, kw, _, out_channels = kernel.shape
     stride_d = strides[0]
@@ -219,6 +211,59 @@ def _conv3d_depth_folded(x: jax.Array, kernel: jax.Array, strides: Sequence[int]
     # XLA's own kernel gradient: with the depth in the batch it is the faster one here.
     y = conv_nd(stacked, folded_kernel, strides[1:], padding[1:], weight_grad="xla")
     return y.reshape(batch, out_depth, *y.shape[1:])
+
+
+def _conv3d_output_folded(x: jax.Array, kernel: jax.Array, strides: Sequence[int],
+                          padding: Sequence[tuple[int, int]]) -> jax.Array:
+    """Depth stride 1 only: the depth taps folded into the output channels instead. One 2D conv
+    of every (padded) depth slice with the kernel as ``[k_h, k_w, C, k_d*C_out]`` gives
+    ``z[d, ..., a, :]``, the contribution of slice ``d`` through depth tap ``a``; then
+    ``y[d] = sum_a z[d + a, ..., a, :]``. Its buffer is ``(D + 2p) * k_d * C_out`` channels
+    per pixel against the input fold's ``D' * k_d * C``: smaller where ``C_out < C``."""
+    batch, depth, height, width, channels = x.shape
+    kd, kh, kw, _, out_channels = kernel.shape
+    padded = jnp.pad(x, ((0, 0), padding[0], (0, 0), (0, 0), (0, 0)))
+    padded_depth = padded.shape[1]
+    out_depth = padded_depth - kd + 1
+    per_tap_kernel = kernel.transpose(1, 2, 3, 0, 4).reshape(kh, kw, channels, kd * out_channels)
+    z = conv_nd(padded.reshape(batch * padded_depth, height, width, channels), per_tap_kernel,
+                strides[1:], padding[1:], weight_grad="xla")
+    z = z.reshape(batch, padded_depth, *z.shape[1:3], kd, out_channels)
+    return sum(z[:, a:a + out_depth, :, :, a] for a in range(kd))
+
+
+def _folds_output(x_shape, kernel_shape, strides, padding) -> bool:
+    """Whether :func:`_conv3d_output_folded` needs the smaller buffer (``C_out < C``, depth
+    stride 1): the first layer of each cost-regularisation U-Net (C = the cost volume's
+    channels, C_out = the U-Net's base width)."""
+    depth, channels = x_shape[1], x_shape[-1]
+    kd, out_channels = kernel_shape[0], kernel_shape[-1]
+    if strides[0] != 1 or kd == 1:
+        return False
+    padded_depth = depth + sum(padding[0])
+    return padded_depth * out_channels < (padded_depth - kd + 1) * channels
+
+
+def _conv3d_depth_folded(x: jax.Array, kernel: jax.Array, strides: Sequence[int],
+                         padding: Sequence[tuple[int, int]]) -> jax.Array:
+    """3D convolution as one 2D convolution over (H, W) with the depth taps folded into the
+    channels: of the input (:func:`_conv3d_input_folded`) or, where that buffer is smaller, of
+    the output (:func:`_conv3d_output_folded`). Same sums, same result (up to summation order)
+    as ``conv_nd``. With CT-MVSNet's small channel counts (8-64) XLA's CPU backend runs this
+    ~8-10x faster than its 3D convolution, forward and backward. Measured on the U-Nets' first
+    layers (XLA:CPU, 2 cores; [D, H, W, C] -> C_out = 8): the output fold's forward takes
+    0.64 s instead of 0.96 s at [48, 128, 160, 32] with 219 instead of 485 MB of temporaries,
+    1.14 vs 1.19 s and 446 vs 731 MB at [32, 256, 320, 18]; its autodiff backward is slower at
+    the larger shape (7.8 vs 5.2 s), so the scheduled VJP differentiates the input fold.
+
+    Args:
+      x: ``[B, D, H, W, C]``; kernel: ``[k_d, k_h, k_w, C, C_out]``.
+    Returns:
+      ``[B, D', H', W', C_out]``.
+    """
+    if _folds_output(x.shape, kernel.shape, strides, padding):
+        return _conv3d_output_folded(x, kernel, strides, padding)
+    return _conv3d_input_folded(x, kernel, strides, padding)
 
 
 def conv3d_depth_folded(x: jax.Array, kernel: jax.Array, strides: Sequence[int],
@@ -238,7 +283,9 @@ def conv3d_depth_folded(x: jax.Array, kernel: jax.Array, strides: Sequence[int],
                                            tuple((int(lo), int(hi)) for lo, hi in padding)))
 
 
-_CONV3D_FOLDED = {s: _with_scheduled_vjp(_conv3d_depth_folded, schedule=s) for s in (True, False)}
+_CONV3D_FOLDED = {s: _with_scheduled_vjp(_conv3d_depth_folded, schedule=s,
+                                          backward_form=_conv3d_input_folded)
+                  for s in (True, False)}
 
 
 def conv(x: jax.Array, kernel: jax.Array, strides: Sequence[int],

@@ -8,7 +8,11 @@ import numpy as np
 import pytest
 
 from conftest import run_on_two_devices
+from ctmvs_jax.conv_ops import conv
 from ctmvs_jax.layers import BatchNorm, conv3d_depth_folded, conv_nd, conv_transpose_subpixel
+from ctmvs_jax.op_forms import OpForms
+
+UNSCHEDULED = OpForms(schedule="xla")  # depth-folded 3D convs, plain autodiff
 
 
 def _conv_transpose_reference(x, kernel, stride, padding, output_padding):
@@ -47,19 +51,35 @@ def test_subpixel_transposed_conv_is_exact(shape, kernel_size, padding, output_p
         np.testing.assert_allclose(a, b, atol=1e-3, rtol=1e-5)
 
 
-@pytest.mark.parametrize("kernel_size,stride,padding", [(3, 1, 1), (3, 2, 1), (1, 1, 0), (2, 1, 0)])
-def test_depth_folded_conv3d_equals_plain_conv(kernel_size, stride, padding):
+@pytest.mark.parametrize("kernel_size,stride,padding,channels,output_fold", [
+    (3, 1, 1, (5, 4), False), (3, 2, 1, (5, 4), False), (1, 1, 0, (5, 4), False),
+    (2, 1, 0, (5, 4), True), (3, 1, 1, (12, 4), True), (2, 1, 0, (12, 4), True),
+    (3, 2, 1, (12, 4), False)])
+def test_depth_folded_conv3d_equals_plain_conv(kernel_size, stride, padding, channels,
+                                               output_fold):
+    """Both folds (input channels; output channels where C_out < C, the U-Nets' first layers)."""
     rng = np.random.default_rng(1)
-    x = jnp.asarray(rng.normal(size=(2, 6, 8, 10, 5)), jnp.float32)
-    kernel = jnp.asarray(rng.normal(size=(kernel_size,) * 3 + (5, 4)), jnp.float32)
+    in_channels, out_channels = channels
+    x = jnp.asarray(rng.normal(size=(2, 6, 8, 10, in_channels)), jnp.float32)
+    kernel = jnp.asarray(rng.normal(size=(kernel_size,) * 3 + channels), jnp.float32)
     args = ((stride,) * 3, [(padding, padding + (kernel_size == 2))] * 3)
+    # The output fold's 2D conv has k_d * C_out output channels, the input fold's C_out.
+    widths = {eqn.outvars[0].aval.shape[-1] for eqn in jax.make_jaxpr(
+        lambda x, k: conv(x, k, *args, forms=UNSCHEDULED))(x, kernel).eqns
+        if eqn.primitive.name == "conv_general_dilated"}
+    assert widths == ({kernel_size * out_channels} if output_fold else {out_channels}), widths
     ours = conv3d_depth_folded(x, kernel, *args)
     ref = conv_nd(x, kernel, *args)
     assert ours.shape == ref.shape
     np.testing.assert_allclose(ours, ref, atol=1e-4)
     cotangent = jnp.asarray(rng.normal(size=ref.shape), jnp.float32)
+    unscheduled = lambda x, k, *args: conv(x, k, *args, forms=UNSCHEDULED)
+    # The scheduled VJP (differentiates the input fold) and plain autodiff of either fold.
     grads = [jax.grad(lambda x, k: jnp.sum(fn(x, k, *args) * cotangent), argnums=(0, 1))(x, kernel)
-             for fn in (conv3d_depth_folded, conv_nd)]
+             for fn in (conv3d_depth_folded, unscheduled, conv_nd)]
+    for a, b in zip(grads[1], grads[2]):
+        np.testing.assert_allclose(a, b, atol=1e-3, rtol=1e-5)
+    grads = grads[::2]
     for a, b in zip(*grads):
         np.testing.assert_allclose(a, b, atol=1e-3, rtol=1e-5)
 

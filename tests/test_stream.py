@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from ctmvs_jax.data import Pipeline
+from ctmvs_jax.data.render import SUPERSAMPLE
 from ctmvs_jax.data.samples import STAGES
 from ctmvs_jax.data.stream import DTU_SWEEP, SyntheticStream, stream_seed
 
@@ -22,6 +23,18 @@ def test_samples_are_deterministic_per_seed(stream):
         np.testing.assert_array_equal(a[key], b[key])
     np.testing.assert_array_equal(a["depth"]["stage3"], b["depth"]["stage3"])
     assert not np.array_equal(stream[3]["images"], a["images"])
+
+
+def test_images_are_supersampled_and_depths_are_the_pixel_centres(stream):
+    point_sampled = SyntheticStream(N, H, W, length=6, supersample=1)[2]
+    sample = stream[2]
+    assert stream.supersample == SUPERSAMPLE > 1
+    np.testing.assert_array_equal(sample["depth"]["stage3"], point_sampled["depth"]["stage3"])
+    np.testing.assert_array_equal(sample["src_depths"]["stage3"],
+                                  point_sampled["src_depths"]["stage3"])
+    # The same scene and exposure; the box filter changes the textured pixels only slightly.
+    difference = np.abs(sample["images"] - point_sampled["images"])
+    assert 0.002 < difference.mean() < 0.05
 
 
 def test_shapes_ranges_and_masks(stream):

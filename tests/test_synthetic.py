@@ -13,7 +13,8 @@ import trimesh
 
 from ctmvs_jax.data import cameras as cam
 from ctmvs_jax.data import io, layouts, samples, synthetic
-from ctmvs_jax.data.render import BOX, CYLINDER, ELLIPSOID, render_view
+from ctmvs_jax.data.render import (BOX, CYLINDER, ELLIPSOID, SUPERSAMPLE, render_view,
+                                   supersampled_intrinsic)
 from ctmvs_jax.data.textures import texture_atlas, texture_names
 
 H, W, V = 128, 160, 7
@@ -97,6 +98,48 @@ def test_views_are_geometrically_and_photometrically_consistent(scene):
         shifted, inside2 = cam.warp_image(scene.images[src, light] / 255.0, r["u_src"] + 3, r["v_src"])
         err2 = np.abs(shifted - scene.images[ref, light] / 255.0).mean(-1)[ok & inside2]
         assert np.median(err2) > 2 * np.median(err)
+
+
+def test_supersampled_images_are_the_box_filtered_fine_render(scene):
+    k, e = scene.intrinsics[0], scene.extrinsics[0]
+    s = SUPERSAMPLE
+    assert s > 1
+    depth, prim, images = render_view(scene.primitives, k, e, H, W, scene.atlas, scene.lights,
+                                      supersample=s)
+    fine_depth, fine_prim, fine_images = render_view(
+        scene.primitives, supersampled_intrinsic(k, s), e, H * s, W * s, scene.atlas, scene.lights)
+    blocks = fine_images.reshape(len(scene.lights), H, s, W, s, 3).astype(np.float64)
+    # The fine grid's rays are computed another way (its own K^-1), equal up to float32
+    # rounding, which flips a few silhouette hits: all but those agree to the rounding.
+    off = np.abs(images - blocks.mean(axis=(2, 4))) > 0.5 + 1e-6
+    assert off.mean() < 2e-3, off.mean()
+    np.testing.assert_array_equal(images, scene.images[0])  # the generator's default
+    # Depth and ids are the centre ray's: exactly the point-sampled render's, not a blend.
+    point_depth, point_prim, _ = render_view(scene.primitives, k, e, H, W)
+    np.testing.assert_array_equal(depth, point_depth)
+    np.testing.assert_array_equal(prim, point_prim)
+    centre = (slice(s // 2, None, s),) * 2
+    assert np.mean(prim != fine_prim[centre]) < 2e-3
+    same = prim == fine_prim[centre]
+    # float32 ray rounding, amplified to ~0.1 mm on surfaces seen at grazing angles.
+    np.testing.assert_allclose(depth[same], fine_depth[centre][same], rtol=1e-5, atol=0.15)
+    with pytest.raises(ValueError, match="odd factor"):
+        render_view(scene.primitives, k, e, H, W, scene.atlas, scene.lights, supersample=2)
+
+
+def test_supersampling_makes_views_match_photometrically():
+    """Point sampling aliases the fine textures differently in each view; the box filter does
+    not, so a source warped onto the reference matches it better."""
+    height, width, light = 64, 80, 3
+    errors = {}
+    for s in (1, SUPERSAMPLE):
+        small = synthetic.generate_scene(5, height, width, num_views=3, supersample=s)
+        r = cam.reproject_depth(small.depths[0], small.intrinsics[0], small.extrinsics[0],
+                                small.depths[1], small.intrinsics[1], small.extrinsics[1])
+        warped, inside = cam.warp_image(small.images[1, light] / 255.0, r["u_src"], r["v_src"])
+        ok = (r["pixel_error"] < 1.0) & (r["depth_error"] < 0.01) & small.masks[0] & inside
+        errors[s] = np.abs(warped - small.images[0, light] / 255.0).mean(-1)[ok].mean()
+    assert errors[SUPERSAMPLE] < 0.8 * errors[1], errors
 
 
 def test_lighting_conditions_differ_but_geometry_does_not(scene):

@@ -20,9 +20,15 @@ import numpy as np
 
 ELLIPSOID, BOX, CYLINDER = 0, 1, 2
 CHUNK = 1 << 16  # rays per jitted call
+# Rays per pixel side of the scene generators' images (synthetic.py, stream.py): a 3x3 box filter.
+# Point sampling (1) aliases textures finer than a pixel into view-dependent moire that no
+# matcher can match: on the demo scene at 128x160 the shipped network got 37.6 % of pixels
+# within 4 mm point-sampled and 63.2 % supersampled (the same weights; README, "Results").
+SUPERSAMPLE = 3
 _EPS = 1e-4
 
-__all__ = ["Primitives", "Lights", "render_view", "render_views", "ELLIPSOID", "BOX", "CYLINDER"]
+__all__ = ["Primitives", "Lights", "render_view", "render_views", "supersampled_intrinsic",
+           "SUPERSAMPLE", "ELLIPSOID", "BOX", "CYLINDER"]
 
 
 @dataclass(frozen=True)
@@ -199,11 +205,14 @@ def _sample_atlas(atlas, tex, u, v):
 
 
 @functools.partial(jax.jit, static_argnames=("counts", "shade"))
-def _render_chunk(start, width, num_pixels, k_inv, cam_to_world, origin, prims, atlas, lights,
+def _render_chunk(start, width, num_pixels, factor, k_inv, cam_to_world, origin, prims, atlas, lights,
                   counts, shade):
+    # Ray ``idx`` of the ``factor``-times finer grid, in the image's pixel coordinates
+    # (supersampled_intrinsic): a block's centre ray is exactly the pixel's (``3u / 3 == u``).
     idx = start + jnp.arange(CHUNK, dtype=jnp.int32)
-    u = (idx % width).astype(jnp.float32)
-    v = (idx // width).astype(jnp.float32)
+    offset = (factor - 1.0) / 2.0
+    u = ((idx % width).astype(jnp.float32) - offset) / factor
+    v = ((idx // width).astype(jnp.float32) - offset) / factor
     m = cam_to_world @ k_inv
     d = tuple(m[i, 0] * u + m[i, 1] * v + m[i, 2] for i in range(3))  # world dir, camera-z 1
     rot, center, size_all = prims["rotation"], prims["center"], prims["size"]
@@ -260,27 +269,48 @@ def _device_inputs(prims: Primitives, atlas, lights):
     return shade, arrays, atlas_j, light_j
 
 
-def _render(inputs, counts, num_lights, intrinsic, extrinsic, height, width):
+def supersampled_intrinsic(intrinsic: np.ndarray, factor: int) -> np.ndarray:
+    """The intrinsic of the ``factor``-times finer grid whose ``factor x factor`` blocks tile the
+    pixels of ``intrinsic``'s image: fine pixel ``factor * u + (factor - 1) / 2`` is coarse pixel
+    ``u`` (integer centres in both), so for an odd ``factor`` each block's middle sample is the
+    coarse pixel's centre."""
+    offset = (factor - 1) / 2.0
+    scale = np.array([[factor, 0.0, offset], [0.0, factor, offset], [0.0, 0.0, 1.0]])
+    return scale @ np.asarray(intrinsic, np.float64)
+
+
+def _render(inputs, counts, num_lights, intrinsic, extrinsic, height, width, supersample=1):
     shade, arrays, atlas_j, light_j = inputs
+    if supersample < 1 or supersample % 2 == 0:
+        raise ValueError(f"render: supersample must be an odd factor >= 1, got {supersample}")
+    if not shade:
+        supersample = 1  # depth and ids are the centre ray's anyway
+    fine_h, fine_w = height * supersample, width * supersample
     k_inv = np.linalg.inv(np.asarray(intrinsic, np.float64)).astype(np.float32)
     ext = np.asarray(extrinsic, np.float64)
     cam_to_world = ext[:3, :3].T.astype(np.float32)
     origin = (-ext[:3, :3].T @ ext[:3, 3]).astype(np.float32)
-    num_pixels = height * width
-    outs = [_render_chunk(jnp.int32(s), jnp.int32(width), jnp.int32(num_pixels), k_inv,
+    num_pixels = fine_h * fine_w
+    outs = [_render_chunk(jnp.int32(s), jnp.int32(fine_w), jnp.int32(num_pixels),
+                          jnp.float32(supersample), k_inv,
                           cam_to_world, origin, arrays, atlas_j, light_j, counts, shade)
             for s in range(0, num_pixels, CHUNK)]
-    depth = np.concatenate([np.asarray(o[0]) for o in outs])[:num_pixels].reshape(height, width)
-    prim = np.concatenate([np.asarray(o[1]) for o in outs])[:num_pixels].reshape(height, width)
+    middle = slice(supersample // 2, None, supersample)  # each block's centre sample
+    depth = np.concatenate([np.asarray(o[0]) for o in outs])[:num_pixels].reshape(fine_h, fine_w)
+    prim = np.concatenate([np.asarray(o[1]) for o in outs])[:num_pixels].reshape(fine_h, fine_w)
+    depth, prim = depth[middle, middle], prim[middle, middle]
     images = None
     if shade:
         images = np.concatenate([np.asarray(o[2]) for o in outs], axis=1)[:, :num_pixels]
-        images = images.reshape(num_lights, height, width, 3)
+        images = images.reshape(num_lights, height, supersample, width, supersample, 3)
+        # A pixel integrates its footprint (box filter), as a camera does: no texture aliasing.
+        images = np.round(images.mean(axis=(2, 4), dtype=np.float32)).astype(np.uint8)
     return depth.astype(np.float32), prim, images
 
 
 def render_view(prims: Primitives, intrinsic: np.ndarray, extrinsic: np.ndarray, height: int,
-                width: int, atlas: np.ndarray | None = None, lights: Lights | None = None):
+                width: int, atlas: np.ndarray | None = None, lights: Lights | None = None,
+                supersample: int = 1):
     """Ray-cast one view.
 
     Args:
@@ -288,6 +318,9 @@ def render_view(prims: Primitives, intrinsic: np.ndarray, extrinsic: np.ndarray,
       intrinsic: ``[3, 3]`` at ``height x width``; extrinsic: ``[4, 4]`` world-to-camera.
       atlas: float32 ``[T, S, S, 3]`` textures; lights: the lighting conditions. Both ``None``
         renders depth only (faster).
+      supersample: odd factor ``s``: the images average ``s x s`` rays per pixel (a box filter
+        over the pixel's footprint, as a camera integrates; 1 point-samples, which aliases
+        textures finer than a pixel); depth and ids stay those of the pixel centre's ray.
 
     Returns:
       ``(depth float32 [H, W] (0 = no surface), primitive id int32 [H, W] (-1 = none),
@@ -295,16 +328,17 @@ def render_view(prims: Primitives, intrinsic: np.ndarray, extrinsic: np.ndarray,
     """
     inputs = _device_inputs(prims, atlas, lights)
     return _render(inputs, prims.counts, len(lights) if lights is not None else 0, intrinsic,
-                   extrinsic, height, width)
+                   extrinsic, height, width, supersample)
 
 
 def render_views(prims: Primitives, intrinsics: np.ndarray, extrinsics: np.ndarray, height: int,
-                 width: int, atlas: np.ndarray | None = None, lights: Lights | None = None):
+                 width: int, atlas: np.ndarray | None = None, lights: Lights | None = None,
+                 supersample: int = 1):
     """:func:`render_view` for ``V`` cameras (``[V, 3, 3]``, ``[V, 4, 4]``), the scene uploaded
     once: ``(depths [V, H, W], primitive ids [V, H, W], images [V, L, H, W, 3] or None)``."""
     inputs = _device_inputs(prims, atlas, lights)
     num_lights = len(lights) if lights is not None else 0
-    views = [_render(inputs, prims.counts, num_lights, k, e, height, width)
+    views = [_render(inputs, prims.counts, num_lights, k, e, height, width, supersample)
              for k, e in zip(intrinsics, extrinsics)]
     images = np.stack([v[2] for v in views]) if inputs[0] else None
     return np.stack([v[0] for v in views]), np.stack([v[1] for v in views]), images

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import cameras as cam
-from .render import Lights, Primitives, render_view
+from .render import SUPERSAMPLE, Lights, Primitives, render_view
 
 # DTU's cam.txt depth line and lighting conditions.
 DTU_DEPTH_MIN, DTU_DEPTH_INTERVAL, DTU_NUM_DEPTH = 425.0, 2.5, 192
@@ -75,8 +75,10 @@ class Scene:
         return cam.select_views(self.pair_scores, num_src)
 
     def render(self, intrinsic: np.ndarray, extrinsic: np.ndarray, height: int, width: int,
-               shade: bool = False):
-        """Re-render this scene through any camera: ``(depth [H, W], images [L, H, W, 3] | None)``."""
+               shade: bool = False, supersample: int = SUPERSAMPLE):
+        """Re-render this scene through any camera: ``(depth [H, W], images [L, H, W, 3] | None)``
+        (``supersample``: :func:`~ctmvs_jax.data.render.render_view`)."""
         depth, _, images = render_view(self.primitives, intrinsic, extrinsic, height, width,
-                                       self.atlas if shade else None, self.lights if shade else None)
+                                       self.atlas if shade else None, self.lights if shade else None,
+                                       supersample)
         return depth, images

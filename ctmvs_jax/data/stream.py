@@ -31,7 +31,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import cameras as cam
-from .render import BOX, CYLINDER, ELLIPSOID, Lights, Primitives, render_views
+from .render import BOX, CYLINDER, ELLIPSOID, SUPERSAMPLE, Lights, Primitives, render_views
 from .samples import STAGES, depth_hypotheses, nearest_pyramid, stack_pyramids, stage_proj_matrices
 from .scene import DTU_DEPTH_INTERVAL, DTU_DEPTH_MIN
 from .textures import texture_atlas
@@ -185,11 +185,12 @@ class SyntheticStream:
       split: "train" or "val" (held-out seeds); length: samples per epoch.
       base_seed: shifts the training seeds (different runs see different scenes).
       num_depth: planes of the sweep; dtu_sweep_fraction: share of samples with DTU's sweep.
+      supersample: rays per pixel side of the images (:data:`~ctmvs_jax.data.render.SUPERSAMPLE`).
     """
 
     def __init__(self, num_views: int, height: int, width: int, split: str = "train",
                  length: int = 100_000, base_seed: int = 0, num_depth: int = 192,
-                 dtu_sweep_fraction: float = 0.5):
+                 dtu_sweep_fraction: float = 0.5, supersample: int = SUPERSAMPLE):
         if split not in ("train", "val"):
             raise ValueError(f"SyntheticStream: split must be 'train' or 'val', got {split!r}")
         if height % 32 or width % 32 or height <= 0 or width <= 0:
@@ -201,6 +202,7 @@ class SyntheticStream:
         self.num_views, self.height, self.width = num_views, height, width
         self.split, self.length, self.base_seed = split, length, base_seed
         self.num_depth, self.dtu_sweep_fraction = num_depth, dtu_sweep_fraction
+        self.supersample = supersample
 
     def __len__(self) -> int:
         return self.length
@@ -232,7 +234,7 @@ class SyntheticStream:
             ref_depth, _, _ = render_views(prims, intr[:1], extr[:1], h, w)
             if np.mean(ref_depth[0] > 0) >= MIN_VALID_FRACTION:
                 break
-        depths, _, images = render_views(prims, intr, extr, h, w, atlas, lights)
+        depths, _, images = render_views(prims, intr, extr, h, w, atlas, lights, self.supersample)
         depth_min, interval = self._sweep(rng, depths[0])
         depth_max = depth_min + interval * self.num_depth
         masks = ((depths >= depth_min) & (depths <= depth_max)).astype(np.float32)

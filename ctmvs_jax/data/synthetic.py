@@ -32,7 +32,7 @@ import numpy as np
 from . import cameras as cam
 from .layouts import (write_blendedmvs_layout, write_dtu_eval_layout, write_dtu_train_layout,
                       write_tanks_layout)
-from .render import BOX, CYLINDER, ELLIPSOID, Lights, Primitives, render_views
+from .render import BOX, CYLINDER, ELLIPSOID, SUPERSAMPLE, Lights, Primitives, render_views
 from .scene import DTU_DEPTH_INTERVAL, DTU_DEPTH_MIN, DTU_NUM_DEPTH, DTU_NUM_LIGHTS, Scene
 from .textures import texture_atlas
 
@@ -198,7 +198,7 @@ def _surface_points(depths, masks, intrinsics, extrinsics, colors, spacing, stri
 def generate_scene(seed: int, height: int = 128, width: int = 160, num_views: int = 49,
                    num_lights: int = DTU_NUM_LIGHTS, name: str | None = None,
                    point_spacing: float = 1.0, point_stride: int = 2,
-                   score_points: int = 20000) -> Scene:
+                   score_points: int = 20000, supersample: int = SUPERSAMPLE) -> Scene:
     """Generate and render one scene (deterministic in ``seed``).
 
     The camera rig depends only on ``(num_views, height, width)``, so scenes of one size share
@@ -212,12 +212,14 @@ def generate_scene(seed: int, height: int = 128, width: int = 160, num_views: in
       point_spacing: voxel size (mm) thinning the GT point cloud (0 keeps every lifted pixel).
       point_stride: pixel stride when lifting depth maps to the GT cloud.
       score_points: GT points sampled for the view-selection scores.
+      supersample: rays per pixel side for the images (:func:`~ctmvs_jax.data.render.render_view`).
     """
     intrinsics, extrinsics = cam.dtu_like_ring(num_views, height, width)
     atlas = texture_atlas()
     prims = make_primitives(seed, len(atlas))
     lights = make_lights(seed, num_lights)
-    depths, _, images = render_views(prims, intrinsics, extrinsics, height, width, atlas, lights)
+    depths, _, images = render_views(prims, intrinsics, extrinsics, height, width, atlas, lights,
+                                     supersample)
     depth_max = DTU_DEPTH_MIN + DTU_DEPTH_INTERVAL * DTU_NUM_DEPTH
     masks = (depths >= DTU_DEPTH_MIN) & (depths <= depth_max)
     ref_light = min(3, num_lights - 1)
