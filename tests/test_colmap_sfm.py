@@ -68,7 +68,12 @@ def umeyama(src: np.ndarray, dst: np.ndarray):
 
 @pytest.fixture(scope="module")
 def scene():
-    return synthetic.generate_scene(SEED, height=H, width=W, num_views=V, num_lights=1)
+    # Point-sampled images (supersample=1), as this test's bounds were set on: with the 3x3 box
+    # filter (the generators' default since 2026-12-20) COLMAP's SIFT finds fewer sharp corners
+    # on this one-light scene and placed one camera 12 mm off (the bound is 6.2 mm); measured,
+    # not tuned further. The converter under test does not depend on how the photos were made.
+    return synthetic.generate_scene(SEED, height=H, width=W, num_views=V, num_lights=1,
+                                    supersample=1)
 
 
 @pytest.fixture(scope="module")
