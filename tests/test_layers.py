@@ -63,25 +63,22 @@ def test_depth_folded_conv3d_equals_plain_conv(kernel_size, stride, padding, cha
     x = jnp.asarray(rng.normal(size=(2, 6, 8, 10, in_channels)), jnp.float32)
     kernel = jnp.asarray(rng.normal(size=(kernel_size,) * 3 + channels), jnp.float32)
     args = ((stride,) * 3, [(padding, padding + (kernel_size == 2))] * 3)
+    unscheduled = lambda x, k: conv(x, k, *args, forms=UNSCHEDULED)  # plain autodiff of the fold
     # The output fold's 2D conv has k_d * C_out output channels, the input fold's C_out.
-    widths = {eqn.outvars[0].aval.shape[-1] for eqn in jax.make_jaxpr(
-        lambda x, k: conv(x, k, *args, forms=UNSCHEDULED))(x, kernel).eqns
-        if eqn.primitive.name == "conv_general_dilated"}
+    widths = {eqn.outvars[0].aval.shape[-1] for eqn in jax.make_jaxpr(unscheduled)(x, kernel).eqns
+              if eqn.primitive.name == "conv_general_dilated"}
     assert widths == ({kernel_size * out_channels} if output_fold else {out_channels}), widths
     ours = conv3d_depth_folded(x, kernel, *args)
     ref = conv_nd(x, kernel, *args)
     assert ours.shape == ref.shape
     np.testing.assert_allclose(ours, ref, atol=1e-4)
     cotangent = jnp.asarray(rng.normal(size=ref.shape), jnp.float32)
-    unscheduled = lambda x, k, *args: conv(x, k, *args, forms=UNSCHEDULED)
-    # The scheduled VJP (differentiates the input fold) and plain autodiff of either fold.
-    grads = [jax.grad(lambda x, k: jnp.sum(fn(x, k, *args) * cotangent), argnums=(0, 1))(x, kernel)
-             for fn in (conv3d_depth_folded, unscheduled, conv_nd)]
-    for a, b in zip(grads[1], grads[2]):
-        np.testing.assert_allclose(a, b, atol=1e-3, rtol=1e-5)
-    grads = grads[::2]
-    for a, b in zip(*grads):
-        np.testing.assert_allclose(a, b, atol=1e-3, rtol=1e-5)
+    grad = lambda fn: jax.grad(lambda x, k: jnp.sum(fn(x, k) * cotangent), argnums=(0, 1))(x, kernel)
+    ref_grads = grad(lambda x, k: conv_nd(x, k, *args))
+    # The scheduled VJP (it differentiates the input fold) and autodiff of the chosen fold.
+    for fn in (lambda x, k: conv3d_depth_folded(x, k, *args), unscheduled):
+        for a, b in zip(grad(fn), ref_grads):
+            np.testing.assert_allclose(a, b, atol=1e-3, rtol=1e-5)
 
 
 def _lax_conv(x, kernel, strides, padding):

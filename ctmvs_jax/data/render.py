@@ -205,8 +205,8 @@ def _sample_atlas(atlas, tex, u, v):
 
 
 @functools.partial(jax.jit, static_argnames=("counts", "shade"))
-def _render_chunk(start, width, num_pixels, factor, k_inv, cam_to_world, origin, prims, atlas, lights,
-                  counts, shade):
+def _render_chunk(start, width, num_pixels, factor, k_inv, cam_to_world, origin, prims, atlas,
+                  lights, counts, shade):
     # Ray ``idx`` of the ``factor``-times finer grid, in the image's pixel coordinates
     # (supersampled_intrinsic): a block's centre ray is exactly the pixel's (``3u / 3 == u``).
     idx = start + jnp.arange(CHUNK, dtype=jnp.int32)

@@ -78,7 +78,7 @@ class Scene:
                shade: bool = False, supersample: int = SUPERSAMPLE):
         """Re-render this scene through any camera: ``(depth [H, W], images [L, H, W, 3] | None)``
         (``supersample``: :func:`~ctmvs_jax.data.render.render_view`)."""
+        atlas, lights = (self.atlas, self.lights) if shade else (None, None)
         depth, _, images = render_view(self.primitives, intrinsic, extrinsic, height, width,
-                                       self.atlas if shade else None, self.lights if shade else None,
-                                       supersample)
+                                       atlas, lights, supersample)
         return depth, images
