@@ -36,7 +36,10 @@ CONFIGS = {
 }
 
 
-def run_one(name: str, repeats: int, remat: bool) -> dict:
+def run_one(name: str, repeats: int, remat: bool, ops: str = "auto") -> dict:
+    from ctmvs_jax.compilation import set_cpu_xla_flags
+
+    set_cpu_xla_flags()  # as the CLIs (CTMVS_JAX_CPU_XLA_FLAGS=0: XLA's defaults)
     import jax
     import numpy as np
 
@@ -52,8 +55,9 @@ def run_one(name: str, repeats: int, remat: bool) -> dict:
         from bench_train import run_one as run_train_step
 
         with tempfile.TemporaryDirectory(prefix="bench_model_cache_") as cache:
-            return run_train_step(name.split("-", 1)[1], repeats, remat, "float32", "ce", cache)
-    model = CTMVSNet(CTMVSNetConfig(remat_cost_regularizer=remat))
+            return run_train_step(name.split("-", 1)[1], repeats, remat, "float32", "ce", cache,
+                                  ops)
+    model = CTMVSNet(CTMVSNetConfig(remat_cost_regularizer=remat, ops=ops))
     images, proj, depth_values = synthetic_inputs(views, height, width)
     variables = jax.jit(model.init)(jax.random.PRNGKey(0), images, proj, depth_values)
     step = jax.jit(lambda v, i, p, d: model.apply(v, i, p, d)["depth"])
@@ -65,15 +69,16 @@ def run_one(name: str, repeats: int, remat: bool) -> dict:
     device = jax.devices()[0]
     lifetime_peak_gb = peak_memory_gb(device)
     reset = device.platform == "cpu" and reset_peak_rss()  # measure the runs, not the compiler
+    resident_gb = peak_memory_gb(device) if reset else None  # before the runs (CPU)
     runs = []
     for _ in range(repeats):
         start = time.perf_counter()
         jax.block_until_ready(step(*args))
         runs.append(time.perf_counter() - start)
     return {"bench": kind, "config": name, "views": views, "height": height, "width": width,
-            "remat": remat, "median_s": float(np.median(runs)), "runs_s": runs,
+            "remat": remat, "ops": ops, "median_s": float(np.median(runs)), "runs_s": runs,
             "compile_s": compile_s, "peak_memory_gb": peak_memory_gb(device),
-            "process_peak_rss_gb": lifetime_peak_gb,
+            "process_peak_rss_gb": lifetime_peak_gb, "resident_before_runs_gb": resident_gb,
             "memory_kind": ("peak_bytes_in_use" if device.platform != "cpu" else
                             "peak_rss_during_runs" if reset else "process_peak_rss"),
             "device": device.platform, "device_kind": device.device_kind,
@@ -85,13 +90,16 @@ def main():
     parser.add_argument("--only", choices=sorted(CONFIGS), action="append")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--remat", action="store_true", help="rematerialise the 3D U-Nets")
+    parser.add_argument("--ops", default="auto",
+                        help="CTMVSNetConfig.ops spec, e.g. 'cpu_tuned,warp=xla' (op forms A/B)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
-        print(json.dumps(run_one(args.only[0], args.repeats, args.remat)), flush=True)
+        print(json.dumps(run_one(args.only[0], args.repeats, args.remat, args.ops)), flush=True)
         return
     for name in args.only or list(CONFIGS):
-        cmd = [sys.executable, __file__, "--worker", "--only", name, "--repeats", str(args.repeats)]
+        cmd = [sys.executable, __file__, "--worker", "--only", name, "--repeats", str(args.repeats),
+               "--ops", args.ops]
         if args.remat:
             cmd.append("--remat")
         result = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ))

@@ -75,7 +75,11 @@ def add_device_axis(value):
     return np.asarray(value)[None]
 
 
-def run_one(name: str, repeats: int, remat: bool, dtype: str, loss: str, cache: str) -> dict:
+def run_one(name: str, repeats: int, remat: bool, dtype: str, loss: str, cache: str,
+            ops: str = "auto") -> dict:
+    from ctmvs_jax.compilation import set_cpu_xla_flags
+
+    set_cpu_xla_flags()  # as the CLIs (CTMVS_JAX_CPU_XLA_FLAGS=0: XLA's defaults)
     import jax
     import numpy as np
 
@@ -88,7 +92,7 @@ def run_one(name: str, repeats: int, remat: bool, dtype: str, loss: str, cache: 
     from ctmvs_jax.weights import init_variables
 
     views, height, width = CONFIGS[name]
-    config = CTMVSNetConfig(remat_cost_regularizer=remat, dtype=dtype)
+    config = CTMVSNetConfig(remat_cost_regularizer=remat, dtype=dtype, ops=ops)
     loss_config = LossConfig(fm_weight=0.0 if loss == "ce" else LossConfig().fm_weight)
     batch = synthetic_batch(views, height, width)
     host = jax.tree.map(lambda x: x[0], batch)
@@ -116,7 +120,8 @@ def run_one(name: str, repeats: int, remat: bool, dtype: str, loss: str, cache: 
         runs.append(time.perf_counter() - start)
     median = float(np.median(runs))
     return {"bench": "train_step", "config": name, "views": views, "height": height,
-            "width": width, "remat": remat, "dtype": dtype, "loss": loss, "median_s": median,
+            "width": width, "remat": remat, "dtype": dtype, "loss": loss, "ops": ops,
+            "median_s": median,
             "steps_per_s": 1.0 / median, "runs_s": runs, "compile_s": compile_s,
             "loss_value": float(metrics["loss/total"][0]), "finite": bool(metrics["finite"][0]),
             "peak_memory_gb": peak_memory_gb(device), "process_peak_rss_gb": lifetime_peak_gb,
@@ -134,12 +139,14 @@ def main():
     parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     parser.add_argument("--loss", default="full", choices=["full", "ce"],
                         help="full: CE + FM (the paper); ce: CE only (the official timing)")
+    parser.add_argument("--ops", default="auto",
+                        help="CTMVSNetConfig.ops spec, e.g. 'cpu_tuned,warp=xla' (op forms A/B)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--cache", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
         print(json.dumps(run_one(args.only[0], args.repeats, args.remat, args.dtype, args.loss,
-                                 args.cache)), flush=True)
+                                 args.cache, args.ops)), flush=True)
         return
     runs = [(name, args.remat) for name in args.only] if args.only else DEFAULT_RUNS
     for name, remat in runs:
@@ -148,7 +155,7 @@ def main():
             for repeats in (0, args.repeats):  # compile (and fill the cache), then train
                 cmd = [sys.executable, __file__, "--worker", "--only", name, "--repeats",
                        str(max(repeats, 1)), "--dtype", args.dtype, "--loss", args.loss,
-                       "--cache", cache] + (["--remat"] if remat else [])
+                       "--ops", args.ops, "--cache", cache] + (["--remat"] if remat else [])
                 result = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ))
                 line = result.stdout.strip().splitlines()[-1] if result.stdout.strip() else ""
                 if result.returncode != 0 or not line.startswith("{"):

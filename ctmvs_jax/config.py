@@ -61,7 +61,7 @@ class CTMVSNetConfig:
       ops: implementation per op family (:mod:`ctmvs_jax.op_forms`): "auto" (CPU-tuned forms on
         the CPU backend, plain XLA ops elsewhere), "cpu_tuned" or "xla", optionally with
         per-family overrides, e.g. "xla,dcn=cpu_tuned" (families: conv3d, kernel_grad, schedule,
-        transpose, dcn). Same values and gradients either way, up to summation order.
+        transpose, dcn, warp). Same values and gradients either way, up to summation order.
       keep_float32: parts of the network computed in float32 when ``dtype`` is lower precision
         (any of ``FLOAT32_PARTS``: "features", "amt", "cost_volume", "regularizer",
         "prob_logits"; the softmax and the geometry are always float32). Default none: with the

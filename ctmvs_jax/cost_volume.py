@@ -20,9 +20,10 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from ctmvs_jax.conv_ops import add_dependency
 from ctmvs_jax.geometry import warp_features
 from ctmvs_jax.layers import Conv, ConvBnReLU, DeconvBnReLU
-from ctmvs_jax.op_forms import OpForms
+from ctmvs_jax.op_forms import OpForms, resolve_ops
 
 
 class SourceViewCost(nn.Module):
@@ -51,13 +52,38 @@ class SourceViewCost(nn.Module):
 
     def _view_term(self, src_features, src_proj, ref_features, ref_proj, hypotheses):
         """``(w + 1) * (ref - warped)^2``, ``[B, D, H, W, C]``."""
-        warped = warp_features(src_features, src_proj, ref_proj, hypotheses)
-        sq_diff = jnp.square(ref_features[:, None] - warped)
+        sq_diff = warped_squared_difference(ref_features, src_features, src_proj, ref_proj,
+                                            hypotheses, by_plane=not self.train
+                                            and resolve_ops(self.ops).tuned("warp"))
         block = lambda name: ConvBnReLU(1, 1, 1, 0, ndim=3, bn_decay=self.bn_decay,
                                         bn_eps=self.bn_eps, axis_name=self.axis_name,
                                         dtype=self.dtype, ops=self.ops, name=name)
         weight = block("w_net_1")(block("w_net_0")(sq_diff, self.train), self.train)
         return (weight + 1) * sq_diff
+
+
+def warped_squared_difference(ref_features, src_features, src_proj, ref_proj, hypotheses,
+                              by_plane: bool):
+    """``(ref - warp(src))^2``: ``[B, H, W, C]`` features, ``[B, 4, 4]`` composed projections,
+    ``hypotheses [B, D, H, W]`` -> ``[B, D, H, W, C]``.
+
+    ``by_plane``: one depth plane at a time (``lax.map``). The bilinear warp gathers its four
+    corners as separate buffers, each the size of the volume: at N=5 512x640 the stage-2 warp's
+    four [32, 256, 320, 16] gathers (670 MB) were the forward's peak. Same values either way
+    (every plane is computed by the same ops). Measured at N=5 512x640 (2026-12-20, AVX2 CPU):
+    peak RSS 1.67 GB by plane, 1.76 GB with 16 MiB of planes per step; the 128x160 train step
+    8 % slower by plane than whole (4.73 vs 4.38 s), hence inference only (op family ``warp``).
+    """
+    if not by_plane:
+        warped = warp_features(src_features, src_proj, ref_proj, hypotheses)
+        return jnp.square(ref_features[:, None] - warped)
+
+    def plane(depth):  # [B, 1, H, W] -> [B, H, W, C]
+        warped = warp_features(src_features, src_proj, ref_proj, depth)[:, 0]
+        return jnp.square(ref_features - warped)
+
+    planes = jax.lax.map(plane, jnp.moveaxis(hypotheses, 1, 0)[:, :, None])  # [D, B, H, W, C]
+    return jnp.moveaxis(planes, 0, 1)
 
 
 def build_cost_volume(module_name: str, ref_features, src_features, ref_proj, src_proj,
@@ -77,7 +103,12 @@ def build_cost_volume(module_name: str, ref_features, src_features, ref_proj, sr
       ``[B, D, H, W, C]`` cost volume.
     """
     batch, num_src = src_features.shape[:2]
+    # Made data-dependent on this stage's inputs: a constant zero volume has no operands, and
+    # XLA:CPU materialised all three stages' accumulators at the start of the program (378 MB
+    # live through the feature network at N=5 512x640).
     accum = jnp.zeros(hypotheses.shape + (ref_features.shape[-1],), dtype)
+    if resolve_ops(ops).tuned("schedule"):
+        accum = add_dependency(accum, hypotheses, ref_features)
     if initializing:
         # Variables must exist before nn.scan can carry them: create them with one plain step
         # (same names and shapes; the values of an init pass do not matter).
@@ -131,10 +162,19 @@ class DFGA(nn.Module):
         upsampled = DeconvBnReLU(channels * depth, 4, 2, 1, 0, ndim=2, name=f"upsample{level}",
                                  **bn)(coarse, train)
         upsampled = upsampled[:, :height, :width]
-        both = jnp.concatenate([upsampled, fine], axis=0)  # coarse-to-fine call, then fine-to-fine
-        both = ConvBnReLU(depth, 3, ndim=2, name=f"conv0_{level - 1}_0", **bn)(both, train, groups=2)
-        both = ConvBnReLU(depth, 1, ndim=2, name=f"conv0_{level - 1}_1", **bn)(both, train, groups=2)
-        coarse_to_fine, fine_to_fine = both[:batch], both[batch:]
+        conv0 = ConvBnReLU(depth, 3, ndim=2, name=f"conv0_{level - 1}_0", **bn)
+        conv1 = ConvBnReLU(depth, 1, ndim=2, name=f"conv0_{level - 1}_1", **bn)
+        if train:
+            # The official coarse-to-fine call, then the fine-to-fine one: one batch of two
+            # groups, whose BatchNorm statistics and updates are those of two calls.
+            both = jnp.concatenate([upsampled, fine], axis=0)
+            both = conv1(conv0(both, train, groups=2), train, groups=2)
+            coarse_to_fine, fine_to_fine = both[:batch], both[batch:]
+        else:
+            # Running statistics: two calls give the same values without the [2B, H, W, CD]
+            # concatenation (335 MB at N=5 512x640, the forward's peak after the warp's).
+            coarse_to_fine = conv1(conv0(upsampled, train), train)
+            fine_to_fine = conv1(conv0(fine, train), train)
         stacked = jnp.concatenate([
             coarse_to_fine[..., None, :], fine_to_fine[..., None, :],
             fine_cost.transpose(0, 2, 3, 4, 1)], axis=-2)  # [B, H, W, C + 2, D]

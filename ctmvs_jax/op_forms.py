@@ -16,6 +16,10 @@ XLA's own kernels (cuDNN, the TPU convolution emitter) are built for. Families:
   (``lax.conv_transpose``'s form).
 - ``dcn``: ``cpu_tuned`` = the row-gather deformable convolution with its hand-written VJP;
   ``xla`` = 36 plain gathers of the projected table, autodiff (scatter-adds).
+- ``warp``: ``cpu_tuned`` = in inference, each source view's warped squared difference one
+  depth plane at a time (``lax.map``), so the four bilinear corner gathers of a whole volume
+  (4x its size, the forward's peak at 512x640) never coexist; training and ``xla`` = the whole
+  volume at once (``cost_volume.warped_squared_difference``).
 
 A spec string (``CTMVSNetConfig.ops``) is ``"auto"``, ``"cpu_tuned"`` or ``"xla"``, optionally
 followed by per-family overrides: ``"xla,dcn=cpu_tuned"``. ``auto`` picks by
@@ -28,7 +32,7 @@ import dataclasses
 from dataclasses import dataclass
 
 FORMS = ("cpu_tuned", "xla")
-FAMILIES = ("conv3d", "kernel_grad", "schedule", "transpose", "dcn")
+FAMILIES = ("conv3d", "kernel_grad", "schedule", "transpose", "dcn", "warp")
 
 
 @dataclass(frozen=True)
@@ -41,6 +45,7 @@ class OpForms:
     schedule: str = "cpu_tuned"
     transpose: str = "cpu_tuned"
     dcn: str = "cpu_tuned"
+    warp: str = "cpu_tuned"
 
     def __post_init__(self):
         for family in FAMILIES:

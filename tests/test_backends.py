@@ -159,3 +159,44 @@ def test_train_step_forms_agree():
         # 3.5e-5 = 3.5 % of lr), so parameters agree to 10 % of the learning rate.
         _assert_close(got, want, f"train step: {what}",
                       atol=0.1 * optim_config.lr if what == "params" else None)
+
+
+def test_warp_forms_agree():
+    """The warped squared difference one depth plane at a time (``warp=cpu_tuned``, inference)
+    vs the whole volume: values and the gradients of both feature maps, on a rig whose
+    hypotheses project partly outside the source image (zero-padded corners)."""
+    from ctmvs_jax import cost_volume
+    from ctmvs_jax.geometry import compose_projection
+
+    rng = np.random.default_rng(9)
+    batch, depth, height, width, channels = 2, 5, 6, 10, 3
+    ref, src = (jnp.asarray(rng.normal(size=(batch, height, width, channels)), jnp.float32)
+                for _ in range(2))
+    extrinsic = np.eye(4, dtype=np.float32)
+    intrinsic = np.array([[8.0, 0, 5, 0], [0, 8.0, 3, 0], [0, 0, 1, 0], [0, 0, 0, 1]], np.float32)
+    moved = extrinsic.copy()
+    moved[:3, :3] = [[np.cos(0.3), 0, np.sin(0.3)], [0, 1, 0], [-np.sin(0.3), 0, np.cos(0.3)]]
+    moved[:3, 3] = [-4.0, 0.5, 0.0]
+    cameras = np.stack([np.stack([extrinsic, intrinsic]), np.stack([moved, intrinsic])])
+    ref_proj, src_proj = (jnp.broadcast_to(compose_projection(jnp.asarray(c[None]))[0],
+                                           (batch, 4, 4)) for c in cameras)
+    hypotheses = jnp.asarray(rng.uniform(0.5, 30.0, size=(batch, depth, height, width)),
+                             jnp.float32)
+    cotangent = jnp.asarray(rng.normal(size=(batch, depth, height, width, channels)), jnp.float32)
+
+    def loss(ref, src, by_plane):
+        out = cost_volume.warped_squared_difference(ref, src, src_proj, ref_proj, hypotheses,
+                                                    by_plane)
+        return jnp.sum(out * cotangent), out
+
+    def run(by_plane):
+        grad = jax.value_and_grad(lambda r, s: loss(r, s, by_plane), argnums=(0, 1),
+                                  has_aux=True)
+        return jax.jit(grad)(ref, src)
+
+    assert "scan" in str(jax.make_jaxpr(lambda r, s: loss(r, s, True))(ref, src))
+    (_, by_plane_out), by_plane_grads = run(True)
+    (_, volume_out), volume_grads = run(False)
+    assert float(jnp.abs(volume_grads[1]).max()) > 0  # some hypotheses land inside the image
+    _assert_close(by_plane_out, volume_out, "warp: values")
+    _assert_close(by_plane_grads, volume_grads, "warp: feature gradients")

@@ -36,9 +36,11 @@ def add_cache_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def apply_cache_arguments(args: argparse.Namespace) -> None:
-    """Turn the cache on (or off) as the flags say, before anything compiles."""
-    from ctmvs_jax.compilation import enable_compilation_cache
+    """Turn the cache on (or off) as the flags say, before anything compiles; and XLA:CPU's
+    flags (:func:`ctmvs_jax.compilation.set_cpu_xla_flags`), where JAX has not started yet."""
+    from ctmvs_jax.compilation import enable_compilation_cache, set_cpu_xla_flags
 
+    set_cpu_xla_flags()
     enable_compilation_cache(args.compilation_cache, enabled=not args.no_compilation_cache)
 
 

@@ -1,0 +1,81 @@
+"""The persistent compilation cache switch and XLA:CPU's flags (``ctmvs_jax.compilation``)."""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import pytest
+
+from ctmvs_jax import compilation
+
+
+@pytest.fixture
+def restore_cache_config():
+    names = ("jax_enable_compilation_cache", "jax_compilation_cache_dir",
+             "jax_persistent_cache_min_compile_time_secs",
+             "jax_persistent_cache_min_entry_size_bytes")
+    saved = {name: getattr(jax.config, name) for name in names}
+    yield
+    for name, value in saved.items():
+        jax.config.update(name, value)
+
+
+def test_enable_compilation_cache(tmp_path, monkeypatch, restore_cache_config):
+    monkeypatch.delenv(compilation.CACHE_SWITCH_ENV, raising=False)
+    folder = tmp_path / "cache" / "xla"
+    assert compilation.enable_compilation_cache(folder) == folder and folder.is_dir()
+    assert jax.config.jax_enable_compilation_cache
+    assert jax.config.jax_compilation_cache_dir == str(folder)
+    assert compilation.enable_compilation_cache(folder, enabled=False) is None
+    assert not jax.config.jax_enable_compilation_cache
+    monkeypatch.setenv(compilation.CACHE_SWITCH_ENV, "off")
+    assert compilation.enable_compilation_cache(folder) is None
+    monkeypatch.delenv(compilation.CACHE_SWITCH_ENV)
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    with pytest.raises(OSError, match="compilation cache directory .*file"):
+        compilation.enable_compilation_cache(blocker / "xla")
+
+
+def test_cpu_xla_flags_after_backends_started_change_nothing(monkeypatch):
+    jax.devices()  # this process's backends are running
+    monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/nonexistent")
+    assert not compilation.set_cpu_xla_flags()
+    assert os.environ["XLA_FLAGS"] == "--xla_dump_to=/nonexistent"
+
+
+def test_cpu_xla_flags_take_effect_in_a_fresh_process():
+    """Switched off by the environment first (nothing changes), then set: the user's own flag
+    stays, and the compiled convolution has no YNNPACK fusion, which it has without the flags
+    (this process)."""
+    x, k = jax.numpy.ones((1, 64, 64, 32)), jax.numpy.ones((3, 3, 32, 32))
+    conv = lambda x, k: jax.nn.relu(jax.lax.conv_general_dilated(
+        x, k, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")))
+    assert "ynn" in jax.jit(conv).lower(x, k).compile().as_text()
+    script = textwrap.dedent("""
+        import os
+        from ctmvs_jax import compilation
+        os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+        os.environ[compilation.CPU_FLAGS_SWITCH_ENV] = "0"
+        assert not compilation.set_cpu_xla_flags()
+        assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=2"
+        del os.environ[compilation.CPU_FLAGS_SWITCH_ENV]
+        assert compilation.set_cpu_xla_flags()
+        assert compilation.set_cpu_xla_flags()  # idempotent: no flag twice
+        flags = os.environ["XLA_FLAGS"].split()
+        assert flags == ["--xla_force_host_platform_device_count=2", *compilation.CPU_XLA_FLAGS]
+        import jax, jax.numpy as jnp
+        assert jax.device_count() == 2
+        x, k = jnp.ones((1, 64, 64, 32)), jnp.ones((3, 3, 32, 32))
+        conv = lambda x, k: jax.nn.relu(jax.lax.conv_general_dilated(
+            x, k, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")))
+        text = jax.jit(conv).lower(x, k).compile().as_text()
+        assert "ynn" not in text, text
+        print("ok")
+    """)
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_PLATFORMS")}
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                            env={**env, "JAX_PLATFORMS": "cpu"}, timeout=300)
+    assert result.returncode == 0 and result.stdout.strip().endswith("ok"), result.stderr[-3000:]
