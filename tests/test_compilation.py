@@ -46,14 +46,29 @@ def test_cpu_xla_flags_after_backends_started_change_nothing(monkeypatch):
     assert os.environ["XLA_FLAGS"] == "--xla_dump_to=/nonexistent"
 
 
+CONV_SCRIPT = """
+import jax, jax.numpy as jnp
+x, k = jnp.ones((1, 64, 64, 32)), jnp.ones((3, 3, 32, 32))
+conv = lambda x, k: jax.nn.relu(jax.lax.conv_general_dilated(
+    x, k, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")))
+print("ynn" in jax.jit(conv).lower(x, k).compile().as_text())
+"""
+
+
+def _fresh_python(script: str) -> str:
+    """Run ``script`` in a new CPU-only process without this process's XLA_FLAGS; its stdout."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("XLA_FLAGS", "JAX_PLATFORMS", compilation.CPU_FLAGS_SWITCH_ENV)}
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                            env={**env, "JAX_PLATFORMS": "cpu"}, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return result.stdout.strip()
+
+
 def test_cpu_xla_flags_take_effect_in_a_fresh_process():
-    """Switched off by the environment first (nothing changes), then set: the user's own flag
-    stays, and the compiled convolution has no YNNPACK fusion, which it has without the flags
-    (this process)."""
-    x, k = jax.numpy.ones((1, 64, 64, 32)), jax.numpy.ones((3, 3, 32, 32))
-    conv = lambda x, k: jax.nn.relu(jax.lax.conv_general_dilated(
-        x, k, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")))
-    assert "ynn" in jax.jit(conv).lower(x, k).compile().as_text()
+    """Without the flags a convolution compiles to a YNNPACK fusion; switched off by the
+    environment nothing changes; set, the user's own flag stays and the fusion is gone."""
+    assert _fresh_python(CONV_SCRIPT).splitlines()[-1] == "True"
     script = textwrap.dedent("""
         import os
         from ctmvs_jax import compilation
@@ -66,16 +81,7 @@ def test_cpu_xla_flags_take_effect_in_a_fresh_process():
         assert compilation.set_cpu_xla_flags()  # idempotent: no flag twice
         flags = os.environ["XLA_FLAGS"].split()
         assert flags == ["--xla_force_host_platform_device_count=2", *compilation.CPU_XLA_FLAGS]
-        import jax, jax.numpy as jnp
+        import jax
         assert jax.device_count() == 2
-        x, k = jnp.ones((1, 64, 64, 32)), jnp.ones((3, 3, 32, 32))
-        conv = lambda x, k: jax.nn.relu(jax.lax.conv_general_dilated(
-            x, k, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")))
-        text = jax.jit(conv).lower(x, k).compile().as_text()
-        assert "ynn" not in text, text
-        print("ok")
-    """)
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_PLATFORMS")}
-    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                            env={**env, "JAX_PLATFORMS": "cpu"}, timeout=300)
-    assert result.returncode == 0 and result.stdout.strip().endswith("ok"), result.stderr[-3000:]
+    """) + CONV_SCRIPT
+    assert _fresh_python(script).splitlines()[-1] == "False"
