@@ -67,12 +67,10 @@ def warped_squared_difference(ref_features, src_features, src_proj, ref_proj, hy
     """``(ref - warp(src))^2``: ``[B, H, W, C]`` features, ``[B, 4, 4]`` composed projections,
     ``hypotheses [B, D, H, W]`` -> ``[B, D, H, W, C]``.
 
-    ``by_plane``: one depth plane at a time (``lax.map``). The bilinear warp gathers its four
-    corners as separate buffers, each the size of the volume: at N=5 512x640 the stage-2 warp's
-    four [32, 256, 320, 16] gathers (670 MB) were the forward's peak. Same values either way
-    (every plane is computed by the same ops). Measured at N=5 512x640 (2026-12-20, AVX2 CPU):
-    peak RSS 1.67 GB by plane, 1.76 GB with 16 MiB of planes per step; the 128x160 train step
-    8 % slower by plane than whole (4.73 vs 4.38 s), hence inference only (op family ``warp``).
+    ``by_plane``: one depth plane at a time (``lax.map``), same values. The warp gathers its four
+    bilinear corners as four volume-sized buffers: at N=5 512x640 the stage-2 ones (670 MB) were
+    the forward's peak. By plane: 1.67 GB peak RSS there (16 MiB steps: 1.76 GB); 8 % slower in
+    the 128x160 train step (4.73 vs 4.38 s), hence inference only (op family ``warp``).
     """
     if not by_plane:
         warped = warp_features(src_features, src_proj, ref_proj, hypotheses)
@@ -103,9 +101,8 @@ def build_cost_volume(module_name: str, ref_features, src_features, ref_proj, sr
       ``[B, D, H, W, C]`` cost volume.
     """
     batch, num_src = src_features.shape[:2]
-    # Made data-dependent on this stage's inputs: a constant zero volume has no operands, and
-    # XLA:CPU materialised all three stages' accumulators at the start of the program (378 MB
-    # live through the feature network at N=5 512x640).
+    # A constant has no operands: XLA:CPU materialised all three stages' accumulators at the
+    # start (378 MB through the feature network at N=5 512x640). Depend on this stage's inputs.
     accum = jnp.zeros(hypotheses.shape + (ref_features.shape[-1],), dtype)
     if resolve_ops(ops).tuned("schedule"):
         accum = add_dependency(accum, hypotheses, ref_features)
@@ -116,7 +113,8 @@ def build_cost_volume(module_name: str, ref_features, src_features, ref_proj, sr
         accum, _ = step(accum, src_features[:, 0], src_proj[:, 0], ref_features, ref_proj,
                         hypotheses)
         return accum
-    # Training updates the BatchNorm statistics once per source view (carried); inference reads them.
+    # Training updates the BatchNorm statistics once per source view (carried); inference
+    # reads them.
     scanned = nn.scan(SourceViewCost,
                       variable_broadcast="params" if train else ["params", "batch_stats"],
                       variable_carry="batch_stats" if train else (),
@@ -165,14 +163,12 @@ class DFGA(nn.Module):
         conv0 = ConvBnReLU(depth, 3, ndim=2, name=f"conv0_{level - 1}_0", **bn)
         conv1 = ConvBnReLU(depth, 1, ndim=2, name=f"conv0_{level - 1}_1", **bn)
         if train:
-            # The official coarse-to-fine call, then the fine-to-fine one: one batch of two
-            # groups, whose BatchNorm statistics and updates are those of two calls.
+            # The official coarse-to-fine, then fine-to-fine call: one batch, 2 BatchNorm groups.
             both = jnp.concatenate([upsampled, fine], axis=0)
             both = conv1(conv0(both, train, groups=2), train, groups=2)
             coarse_to_fine, fine_to_fine = both[:batch], both[batch:]
         else:
-            # Running statistics: two calls give the same values without the [2B, H, W, CD]
-            # concatenation (335 MB at N=5 512x640, the forward's peak after the warp's).
+            # Running statistics: two calls, same values, no [2B, H, W, CD] concat (335 MB).
             coarse_to_fine = conv1(conv0(upsampled, train), train)
             fine_to_fine = conv1(conv0(fine, train), train)
         stacked = jnp.concatenate([
