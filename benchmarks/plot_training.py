@@ -48,7 +48,9 @@ def plot(runs: dict[str, list], out: Path) -> None:
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("iteration")
         ax.grid(alpha=0.3)
-    axes[0].set_yscale("log")
+    errors = [m[PANELS[0][0]] for points in runs.values() for _, m in points if PANELS[0][0] in m]
+    if errors and max(errors) > 3 * min(errors):  # a log axis only where it spans a wide range
+        axes[0].set_yscale("log")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -9,11 +9,10 @@ loop), ``fusion`` (:class:`FusionConfig`) and ``eval`` (:class:`EvalConfig`). ``
 ``loss`` are all that shape the compiled train step besides ``model``. Each section
 checks its values when built (:class:`ConfigError`, one line naming ``section.field``).
 
-Presets live here and only here: :func:`get_preset` (``dtu``, ``blendedmvs``, ``tnt``,
-``synthetic``) and :func:`fusion_preset` (the official fusion thresholds per method and data
-set). Command-line overrides ``section.field=value``, typed from these annotations, are
+Presets live here and only here: :func:`get_preset` and :func:`fusion_preset` (the official
+fusion thresholds). Overrides ``section.field=value``, typed from these annotations:
 :mod:`ctmvs_jax.overrides`. Configs stored before ``optim`` / ``loss`` had their own sections
-(``train.lr`` ...) are read through :func:`upgrade_config_dict`.
+are read through :func:`upgrade_config_dict`.
 """
 
 from __future__ import annotations
@@ -49,9 +48,8 @@ class CTMVSNetConfig:
       bn_momentum: Flax BatchNorm decay (PyTorch momentum 0.1).
       bn_eps: BatchNorm epsilon.
       dtype: compute dtype ("float32" or "bfloat16"); parameters stay float32.
-      remat_cost_regularizer: wrap the 3D U-Nets in ``jax.checkpoint`` to save memory. On
-        XLA:CPU it saves little (13.6 -> 13.3 GB, 4 % slower, N=5 at 512x640): XLA:CPU drops
-        the optimisation barriers that keep a recomputation in the backward pass.
+      remat_cost_regularizer: wrap the 3D U-Nets in ``jax.checkpoint`` to save memory (on
+        XLA:CPU little: 13.6 -> 13.3 GB, 4 % slower, N=5 at 512x640).
       remat_feature_heads: recompute FeatureNet's deformable heads (DCN offsets, bilinear tables,
         BatchNorm activations) in the backward pass instead of keeping them: they are the
         largest full-resolution activations of the training step.
@@ -59,15 +57,11 @@ class CTMVSNetConfig:
         difference in the backward pass, so training memory does not grow with the number of
         views (the fold's carry is the only per-stage volume kept).
       ops: implementation per op family (:mod:`ctmvs_jax.op_forms`): "auto" (CPU-tuned forms on
-        the CPU backend, plain XLA ops elsewhere), "cpu_tuned" or "xla", optionally with
-        per-family overrides, e.g. "xla,dcn=cpu_tuned" (families: conv3d, kernel_grad, schedule,
-        transpose, dcn, warp). Same values and gradients either way, up to summation order.
-      keep_float32: parts of the network computed in float32 when ``dtype`` is lower precision
-        (any of ``FLOAT32_PARTS``: "features", "amt", "cost_volume", "regularizer",
-        "prob_logits"; the softmax and the geometry are always float32). Default none: with the
-        shipped weights (N=3 128x160) keeping the logits, the cost volume or the whole U-Net in
-        float32 left 11-13 % of final depths > 4 intervals off, as all-bfloat16 (11.5 %);
-        measure with ``benchmarks/bench_precision.py``.
+        CPU, plain XLA ops elsewhere), "cpu_tuned" or "xla", with per-family overrides, e.g.
+        "xla,dcn=cpu_tuned". Same values and gradients either way, up to summation order.
+      keep_float32: parts computed in float32 when ``dtype`` is lower precision (any of
+        ``FLOAT32_PARTS``; the softmax and the geometry are always float32). Default none: no
+        part helped (README, "bfloat16"; ``benchmarks/bench_precision.py``).
       (The remat options change memory and time of training only; values and gradients are the
       same, and inference ignores them.)
     """
@@ -433,6 +427,8 @@ class EvalConfig:
       tnt_tau: Tanks and Temples F-score threshold (None = no F-score; needs
         ``{scene}/{scene}.ply``).
       random_seed: seed of the random weights used when no checkpoint is given.
+      num_views: views per depth map in evaluation (reference + sources; None = the training
+        ``data.num_views``); :func:`evaluation_config` applies it.
     """
 
     batch_per_device: int = 1
@@ -440,9 +436,12 @@ class EvalConfig:
     stage_previews: bool = False
     tnt_tau: float | None = None
     random_seed: int = 0
+    num_views: int | None = None
 
     def __post_init__(self):
         _require(self.batch_per_device >= 1, "eval.batch_per_device", self.batch_per_device, ">= 1")
+        _require(self.num_views is None or self.num_views >= 2, "eval.num_views", self.num_views,
+                 "None or at least 2 (a reference and a source view)")
         _require(self.tnt_tau is None or self.tnt_tau > 0, "eval.tnt_tau", self.tnt_tau,
                  "None or a positive distance")
 
@@ -489,9 +488,7 @@ def upgrade_config_dict(stored: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-# ----------------------------------------------------------------------------------------------
-# Presets: the one place that names settings
-# ----------------------------------------------------------------------------------------------
+# Presets: the one place that names settings.
 
 #: Presets of :func:`get_preset`; ``train.py`` trains the first three, ``eval.py`` evaluates
 #: :data:`EVAL_PRESETS`.
@@ -574,7 +571,8 @@ def get_preset(name: str) -> Config:
         # A CPU-sized recipe on fresh rendered scenes (ctmvs_jax.data.stream): N=3 at 64x96
         # (the network is fully convolutional; the stream's focal lengths give the pixel scale
         # of 128x160 to 320x400 images), 250 samples per epoch (new seeds every epoch),
-        # validation on 32 held-out scenes every epoch.
+        # validation on 32 held-out scenes every epoch. Evaluated at N=5 as DTU (README, "The
+        # shipped checkpoint": fused clouds of 6 held-out scenes 2.17x -> 1.99x the GT fusion).
         return Config(
             name, model,
             DataConfig(dataset="synthetic", num_views=3, height=64, width=96, max_h=128,
@@ -584,14 +582,18 @@ def get_preset(name: str) -> Config:
             LossConfig(fm_weight=0.0),
             TrainConfig(epochs=40, log_every=25, image_every=250, checkpoint_every=250,
                         validate_at_start=True, output_dir="runs/synthetic"),
-            fusion=fusion_preset("normal"))
+            fusion=fusion_preset("normal"), eval=EvalConfig(num_views=5))
     raise ConfigError(f"unknown preset {name!r}: expected one of {', '.join(PRESETS)}")
 
 
 def evaluation_config(config: Config) -> Config:
-    """``config`` as evaluation reads it: the on-the-fly ``synthetic`` data set has no test split;
-    its scenes on disk (``eval.py --demo``, ``train.py --generate-synthetic``) are written in the
-    DTU-eval layout, so evaluation reads them as ``dtu``. Other configs are returned as they are."""
-    if config.data.dataset != "synthetic":
-        return config
-    return dataclasses.replace(config, data=dataclasses.replace(config.data, dataset="dtu"))
+    """``config`` as evaluation reads it: ``data.num_views`` is ``eval.num_views`` where that is
+    set; the on-the-fly ``synthetic`` data set has no test split, and its scenes on disk
+    (``eval.py --demo``, ``train.py --generate-synthetic``) are in the DTU-eval layout, so
+    evaluation reads them as ``dtu``."""
+    data = config.data
+    if config.eval.num_views is not None:
+        data = dataclasses.replace(data, num_views=config.eval.num_views)
+    if data.dataset == "synthetic":
+        data = dataclasses.replace(data, dataset="dtu")
+    return dataclasses.replace(config, data=data)

@@ -209,8 +209,9 @@ def run_demo(out_dir: str | os.PathLike, checkpoint: str | os.PathLike | None = 
     gt = gt_depth_cloud(data, scan, fusion_config, out_dir / "gt_depth")
     rows = compare_runs(summary, untrained, scan, gt)
     write_json(out_dir / "demo_comparison.json", rows)
+    setting = f"{height}x{width}, {config.data.num_views} views per depth map"
     atomic_write_bytes(out_dir / "demo_comparison.md",
-                       _comparison_markdown(rows, scan, f"{height}x{width}").encode())
+                       _comparison_markdown(rows, scan, setting).encode())
     summary["comparison"] = rows
     return summary
 

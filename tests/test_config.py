@@ -10,8 +10,8 @@ import pytest
 
 from ctmvs_jax.cli import eval as eval_cli
 from ctmvs_jax.cli import train as train_cli
-from ctmvs_jax.config import (SECTIONS, Config, ConfigError, CTMVSNetConfig, get_preset,
-                              upgrade_config_dict)
+from ctmvs_jax.config import (SECTIONS, Config, ConfigError, CTMVSNetConfig, evaluation_config,
+                              get_preset, upgrade_config_dict)
 from ctmvs_jax.overrides import (OverrideError, apply_overrides, config_from_dict, field_docs,
                                  fields_help)
 
@@ -71,6 +71,7 @@ def test_unknown_keys_and_wrong_types_are_named(item, message):
     ("data.interval_scale=0", "data.interval_scale=0.0: expected a positive number"),
     ("data.interval_scale=-1", "data.interval_scale=-1.0: expected a positive number"),
     ("data.num_views=1", "data.num_views=1: expected at least 2"),
+    ("eval.num_views=1", "eval.num_views=1: expected None or at least 2"),
     ("data.height=500", "data.height=500: expected a positive multiple of 32"),
     ("fusion.method=fusibile", "fusion.method='fusibile'"),
 ])
@@ -158,5 +159,11 @@ def test_presets():
     assert get_preset("blendedmvs").loss.fm_weight == 1.2
     assert get_preset("blendedmvs").data.num_views == 4
     assert get_preset("dtu").model == CTMVSNetConfig() and isinstance(get_preset("tnt"), Config)
+    # evaluation reads the synthetic preset's scenes as DTU, at eval.num_views (5, as DTU's test)
+    evaluated = evaluation_config(synthetic)
+    assert (evaluated.data.dataset, evaluated.data.num_views) == ("dtu", 5)
+    assert evaluation_config(get_preset("dtu")).data == get_preset("dtu").data
+    three = evaluation_config(apply_overrides(synthetic, ["eval.num_views=3"]))
+    assert three.data.num_views == 3 and three.data.height == synthetic.data.height
     with pytest.raises(ConfigError, match="unknown preset 'nope'"):
         get_preset("nope")

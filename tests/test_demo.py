@@ -94,3 +94,6 @@ def test_demo_checkpoint_is_far_better_than_the_untrained_network(demo_run):
     assert overall["untrained"] is None or overall["trained"] < overall["untrained"], overall
     summary = json.loads((out / "eval_summary.json").read_text())
     assert summary["weights"] == str(demo.DEMO_CHECKPOINT)
+    # DTU's test setting, N=5 per depth map (the preset's eval.num_views), not the training N=3
+    assert summary["data"]["num_views"] == get_preset("synthetic").eval.num_views == 5
+    assert "5 views per depth map" in (out / "demo_comparison.md").read_text()

@@ -42,7 +42,7 @@ def run(data_root, tmp_path_factory):
     out = work / "out"
     command = [sys.executable, "eval.py", "--preset", "synthetic", "--data", str(data_root),
                "--checkpoint", str(checkpoint), "--out", str(out), "--stage-previews",
-               "--no-progress", "model.ndepths=(16,8,8)", "data.num_views=3",
+               "--no-progress", "model.ndepths=(16,8,8)", "eval.num_views=3",
                # random weights: accept every confident-enough pixel seen by one source
                "fusion.thres_view=1", "fusion.conf_threshold=0.0"]
     env = dict(os.environ, JAX_PLATFORMS="cpu")
@@ -128,7 +128,7 @@ def test_fusing_gt_depth_through_the_written_layout_is_accurate(run, data_root, 
 
 def _cli_args(data_root, out, checkpoint=None, *extra):
     args = ["--preset", "synthetic", "--data", str(data_root), "--out", str(out), "--no-progress",
-            "model.ndepths=(16,8,8)", "data.num_views=3", *extra]
+            "model.ndepths=(16,8,8)", "eval.num_views=3", *extra]
     return args + (["--checkpoint", str(checkpoint)] if checkpoint else [])
 
 
@@ -213,7 +213,7 @@ def test_a_truncated_image_is_refused_before_anything_runs(data_root, tmp_path, 
     checkpoint = run[0].parent / "random_small.npz"
     assert cli.main(["--preset", "synthetic", "--data", str(broken), "--checkpoint",
                      str(checkpoint), "--out", str(out), "--no-progress",
-                     "--set", "model.ndepths=(16,8,8)", "data.num_views=3"]) == 2
+                     "--set", "model.ndepths=(16,8,8)", "eval.num_views=3"]) == 2
     err = capsys.readouterr().err
     assert image.name in err and "Traceback" not in err
     assert not (out / "scan1").exists()

@@ -7,7 +7,7 @@ Usage::
     python eval.py --preset tnt --data /data/TankandTemples --checkpoint model_bld.ckpt \\
         --out outputs/tnt
     python eval.py --preset synthetic --data /tmp/syn --scans scan1 --out outputs/syn \\
-        --set "model.ndepths=(16,8,8)" data.num_views=3 fusion.thres_view=2
+        --set "model.ndepths=(16,8,8)" eval.num_views=3 fusion.thres_view=2
     python eval.py --demo --out outputs/demo         # a generated scene, end to end
 
 Writes under ``--out``: ``{scan}/depth_est/{vid:08}.pfm``, ``{scan}/confidence/{vid:08}.pfm``,
@@ -21,7 +21,8 @@ Settings: ``--set section.field=value`` for the ``model``, ``data``, ``fusion`` 
 sections (listed below). The fusion method and its thresholds come from the preset (dtu: gipuma,
 tnt: dynamic, others: normal; ``ctmvs_jax.config.fusion_preset``); ``--fusion METHOD`` takes
 that method's official thresholds instead. The older spelling without ``--set`` (``eval.py ...
-fusion.thres_view=2``) still works.
+fusion.thres_view=2``) still works. Views per depth map: ``eval.num_views`` where set (the
+synthetic preset: 5, DTU's test setting), else ``data.num_views``.
 
 Each scan also gets ``{scan}/manifest.json``: the weights (path with SHA-256 or orbax step, or
 random and the seed), a digest of the settings, and every view with the hash of its depth map. A
