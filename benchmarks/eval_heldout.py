@@ -1,0 +1,74 @@
+#!/usr/bin/env python
+"""Held-out DTU-layout scenes through the demo's code path: depth metrics, the fused cloud and
+its ratio to the same scene's GT-depth fusion, for a checkpoint and several views per depth map.
+
+Scenes are ``ctmvs_jax.demo.make_demo_scene(root, seed=S)`` (7 views; pick seeds other than the
+demo's, 1), evaluated as ``eval.py --demo`` does (the synthetic preset, normal fusion), with
+``eval.num_views`` set per run. One JSON line per (seed, views)::
+
+    python benchmarks/eval_heldout.py --checkpoint ctmvs_jax/assets/ctmvsnet_synthetic.npz \\
+        --seeds 11,12,13,14,15,16 --views 3,5 --size 128x160 --out /tmp/heldout
+
+(The README's "Evaluated with 5 views per depth map" table.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--checkpoint", required=True)
+    parser.add_argument("--seeds", default="11,12,13,14,15,16")
+    parser.add_argument("--views", default="3,5")
+    parser.add_argument("--size", default="128x160", metavar="HxW")
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args(argv)
+
+    from ctmvs_jax.compilation import set_cpu_xla_flags
+
+    set_cpu_xla_flags()  # as the CLIs
+    from ctmvs_jax import demo, weights
+    from ctmvs_jax.config import evaluation_config, get_preset
+    from ctmvs_jax.evaluation import run_evaluation
+    from ctmvs_jax.overrides import apply_overrides
+    from ctmvs_jax.predictor import Predictor
+
+    height, width = (int(x) for x in args.size.split("x"))
+    for seed in (int(s) for s in args.seeds.split(",")):
+        scene_dir = args.out / f"seed{seed}_{args.size}"
+        root, scan = scene_dir / "data", f"scan{seed}"
+        if not (root / scan).is_dir():
+            demo.make_demo_scene(root, seed=seed, height=height, width=width)
+        preset = get_preset("synthetic")
+        gt = demo.gt_depth_cloud(root, scan, preset.fusion, scene_dir / "gt_depth")
+        for views in (int(v) for v in args.views.split(",")):
+            config = apply_overrides(preset, [f"eval.num_views={views}"])
+            config = evaluation_config(dataclasses.replace(config, data=dataclasses.replace(
+                config.data, root=str(root), max_h=height, max_w=width)))
+            loaded = weights.read_weights(args.checkpoint, config.model)
+            summary = run_evaluation(
+                config, scene_dir / f"views{views}", variables=None,
+                predictor=Predictor(loaded.variables, config.model), fusion_config=config.fusion,
+                scans=[scan], progress=False, overwrite=True)
+            record = summary["per_scan"][scan]
+            overall, gt_overall = record["metrics"]["overall"], gt["metrics"]["overall"]
+            print(json.dumps({
+                "seed": seed, "size": args.size, "views": views, "checkpoint": args.checkpoint,
+                "within_4mm": record["depth_metrics"]["within_4"],
+                "abs_err_mm": record["depth_metrics"]["abs_err"],
+                "accuracy_mm": record["metrics"]["accuracy"],
+                "completeness_mm": record["metrics"]["completeness"],
+                "overall_mm": overall, "gt_overall_mm": gt_overall,
+                "overall_ratio": overall / gt_overall,
+                "fused_points": record["fusion"]["total_points"],
+                "gt_fused_points": gt["fusion"]["total_points"]}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
