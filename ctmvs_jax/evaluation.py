@@ -394,7 +394,9 @@ def run_evaluation(config: Config, out_dir: str | os.PathLike, *, variables: Map
     (settings, provenance, timings, points per scan).
 
     Args:
-      config: the preset after overrides; ``config.data.root`` is the data folder.
+      config: the preset after overrides; ``config.data.root`` is the data folder. Read through
+        :func:`ctmvs_jax.config.evaluation_config`: ``eval.num_views``, where set, outranks
+        ``data.num_views`` as the views per depth map.
       variables: the weights (None only with ``run_inference=False`` or a ``predictor``).
       fusion_config: a :class:`ctmvs_jax.fusion.FusionConfig` (required with ``run_fusion``).
       scans: scan names (default: the loader's list).

@@ -169,7 +169,9 @@ def scene(tmp_path_factory):
                                 width=96, num_views=VIEWS)
     config = get_preset("synthetic")
     data = dataclasses.replace(config.data, dataset="dtu_eval", root=str(root), num_views=3)
-    return dataclasses.replace(config, model=SMALL, data=data)
+    # eval.num_views=None: data.num_views is the views per depth map (the preset's 5 > 4 views)
+    return dataclasses.replace(config, model=SMALL, data=data,
+                               eval=dataclasses.replace(config.eval, num_views=None))
 
 
 @pytest.fixture(scope="module")
