@@ -15,7 +15,6 @@ demo's, 1), evaluated as ``eval.py --demo`` does (the synthetic preset, normal f
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 
@@ -33,28 +32,25 @@ def main(argv=None) -> int:
 
     set_cpu_xla_flags()  # as the CLIs
     from ctmvs_jax import demo, weights
-    from ctmvs_jax.config import evaluation_config, get_preset
+    from ctmvs_jax.config import get_preset
     from ctmvs_jax.evaluation import run_evaluation
-    from ctmvs_jax.overrides import apply_overrides
     from ctmvs_jax.predictor import Predictor
 
     height, width = (int(x) for x in args.size.split("x"))
+    model = get_preset("synthetic").model  # the view count changes the data, not the network
+    predictor = Predictor(weights.read_weights(args.checkpoint, model).variables, model)
     for seed in (int(s) for s in args.seeds.split(",")):
         scene_dir = args.out / f"seed{seed}_{args.size}"
         root, scan = scene_dir / "data", f"scan{seed}"
         if not (root / scan).is_dir():
             demo.make_demo_scene(root, seed=seed, height=height, width=width)
-        preset = get_preset("synthetic")
-        gt = demo.gt_depth_cloud(root, scan, preset.fusion, scene_dir / "gt_depth")
+        fusion = demo.demo_config(root, height, width).fusion
+        gt = demo.gt_depth_cloud(root, scan, fusion, scene_dir / "gt_depth")
         for views in (int(v) for v in args.views.split(",")):
-            config = apply_overrides(preset, [f"eval.num_views={views}"])
-            config = evaluation_config(dataclasses.replace(config, data=dataclasses.replace(
-                config.data, root=str(root), max_h=height, max_w=width)))
-            loaded = weights.read_weights(args.checkpoint, config.model)
+            config = demo.demo_config(root, height, width, [f"eval.num_views={views}"])
             summary = run_evaluation(
-                config, scene_dir / f"views{views}", variables=None,
-                predictor=Predictor(loaded.variables, config.model), fusion_config=config.fusion,
-                scans=[scan], progress=False, overwrite=True)
+                config, scene_dir / f"views{views}", variables=None, predictor=predictor,
+                fusion_config=config.fusion, scans=[scan], progress=False, overwrite=True)
             record = summary["per_scan"][scan]
             overall, gt_overall = record["metrics"]["overall"], gt["metrics"]["overall"]
             print(json.dumps({

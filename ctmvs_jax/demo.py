@@ -9,6 +9,7 @@ quickstart notebook does):
   validation error). :func:`demo_checkpoint` returns its path or says how to make it.
 - :func:`make_demo_scene`: a synthetic scene in the DTU-eval layout with GT depth maps and the
   GT cloud, from a seed that the training scenes never use.
+- :func:`demo_config`: the config the demo evaluates such scenes with.
 - :func:`export_checkpoint`: a ``train.py`` run folder -> the shipped ``.npz``.
 - :func:`run_demo`: evaluate the scene with the shipped weights and, for comparison, with the same
   network untrained; writes ``demo_comparison.{json,md}``.
@@ -38,7 +39,7 @@ COMPARED = (("depth_metrics", "abs_err", "depth abs error (mm)"),
             ("metrics", "overall", "cloud overall (mm)"),
             ("fusion", "total_points", "fused points"))
 
-__all__ = ["DEMO_CHECKPOINT", "DEMO_SEED", "demo_checkpoint", "make_demo_scene",
+__all__ = ["DEMO_CHECKPOINT", "DEMO_SEED", "demo_checkpoint", "make_demo_scene", "demo_config",
            "export_checkpoint", "compare_runs", "gt_depth_cloud", "run_demo"]
 
 
@@ -150,6 +151,23 @@ def gt_depth_cloud(data_root: str | os.PathLike, scan: str, fusion_config,
     return {"metrics": metrics, "fusion": {"total_points": int(len(result.points))}}
 
 
+def demo_config(data_root: str | os.PathLike, height: int = DEMO_HEIGHT, width: int = DEMO_WIDTH,
+                overrides: list[str] | None = None, fusion: str | None = None):
+    """The demo's evaluation config for scenes under ``data_root`` written by
+    :func:`make_demo_scene` at ``height x width``: the ``synthetic`` preset, ``fusion``'s official
+    thresholds if given, ``overrides`` (``section.field=value``), read through
+    :func:`ctmvs_jax.config.evaluation_config`."""
+    from ctmvs_jax.config import evaluation_config, fusion_preset, get_preset
+    from ctmvs_jax.overrides import apply_overrides
+
+    config = get_preset("synthetic")
+    if fusion is not None:
+        config = dataclasses.replace(config, fusion=fusion_preset(fusion))
+    config = apply_overrides(config, list(overrides or []))
+    return evaluation_config(dataclasses.replace(config, data=dataclasses.replace(
+        config.data, root=str(data_root), max_h=height, max_w=width)))
+
+
 def run_demo(out_dir: str | os.PathLike, checkpoint: str | os.PathLike | None = None,
              overrides: list[str] | None = None, *, compare_untrained: bool = True,
              progress: bool = True, fusion: str | None = None, overwrite: bool = False,
@@ -172,19 +190,12 @@ def run_demo(out_dir: str | os.PathLike, checkpoint: str | os.PathLike | None = 
     """
     from ctmvs_jax import weights
     from ctmvs_jax.atomic import atomic_write_bytes, write_json
-    from ctmvs_jax.config import evaluation_config, fusion_preset, get_preset
     from ctmvs_jax.evaluation import run_evaluation
-    from ctmvs_jax.overrides import apply_overrides
     from ctmvs_jax.predictor import Predictor
 
     out_dir = Path(out_dir)
     data = make_demo_scene(out_dir / "data", height=height, width=width)
-    config = get_preset("synthetic")
-    if fusion is not None:
-        config = dataclasses.replace(config, fusion=fusion_preset(fusion))
-    config = apply_overrides(config, list(overrides or []))
-    config = evaluation_config(dataclasses.replace(config, data=dataclasses.replace(
-        config.data, root=str(data), max_h=height, max_w=width)))
+    config = demo_config(data, height, width, overrides, fusion)
     fusion_config = config.fusion
     checkpoint = Path(checkpoint) if checkpoint is not None else demo_checkpoint()
     scan = f"scan{DEMO_SEED}"
