@@ -240,6 +240,29 @@ def test_one_step_updates_all_but_the_dead_branches(setup, one_device_step):
     np.testing.assert_allclose(metrics["lr"][0], 1e-3 / 3, rtol=1e-6)
 
 
+def test_the_loop_waits_for_the_oldest_step_past_its_in_flight_limit():
+    # ~0.1-0.5 s of matrix products per call, dispatched asynchronously
+    @jax.jit
+    def slow_step(x):
+        for _ in range(8):
+            x = jnp.tanh(x @ x)
+        return x
+
+    x = jnp.full((1024, 1024), 1e-3, jnp.float32)
+    slow_step(x).block_until_ready()
+    in_flight = T.StepsInFlight(limit=1)
+    first = slow_step(x)
+    in_flight.add(first)
+    assert len(in_flight) == 1
+    second = slow_step(first)
+    in_flight.add(second)  # over the limit: returns only once the first has finished
+    assert first.is_ready() and len(in_flight) == 1
+    jax.block_until_ready(second)
+    assert T.STEPS_IN_FLIGHT >= 1
+    with pytest.raises(ValueError, match="limit must be >= 1"):
+        T.StepsInFlight(limit=0)
+
+
 def test_non_finite_loss_leaves_the_state_untouched(setup, first_batch):
     poisoned = dict(first_batch, images=np.full_like(first_batch["images"], np.nan))
     new_state, metrics, _ = setup.steps.train_step(T.replicate(setup.state), poisoned)

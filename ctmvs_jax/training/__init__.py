@@ -17,9 +17,9 @@ Data flows: config -> :func:`setup_training` (data pipelines, :mod:`ctmvs_jax.we
 
 from .checkpoints import (BEST_METRIC, RESUMABLE_FIELDS, Checkpoints, ConfigChangedError,
                           RunError, check_workdir, config_differences)
-from .loop import (BatchSizeError, TrainingSetup, device_arrays, evaluate, example_inputs,
-                   maybe_initialize_distributed, per_device_batch_size, setup_training,
-                   train_and_evaluate)
+from .loop import (STEPS_IN_FLIGHT, BatchSizeError, StepsInFlight, TrainingSetup,
+                   device_arrays, evaluate, example_inputs, maybe_initialize_distributed,
+                   per_device_batch_size, setup_training, train_and_evaluate)
 from .optim import ADAM_EPS, learning_rate_schedule, make_optimizer, unused_parameters
 from .preemption import StopRequest
 from .state import AXIS, TrainState, create_train_state, replicate, unreplicate
@@ -35,5 +35,6 @@ __all__ = [
     "BatchSizeError", "device_arrays", "example_inputs", "Checkpoints", "RunError",
     "ConfigChangedError", "check_workdir", "config_differences", "StopRequest", "SummaryWriter",
     "TrainingLog", "depth_images", "sample_images", "maybe_initialize_distributed",
-    "TrainingSetup", "setup_training", "evaluate", "train_and_evaluate",
+    "TrainingSetup", "setup_training", "evaluate", "train_and_evaluate", "STEPS_IN_FLIGHT",
+    "StepsInFlight",
 ]

@@ -1,9 +1,16 @@
 """The training loop: set-up (data, weights, frozen parameters, compiled steps), validation, and
 :func:`train_and_evaluate` (tqdm, TensorBoard, checkpoints, resume of step, optimiser, schedule
-and data position, clean stops on SIGTERM / Ctrl-C)."""
+and data position, clean stops on SIGTERM / Ctrl-C).
+
+JAX dispatches steps asynchronously; :class:`StepsInFlight` keeps the loop at most
+:data:`STEPS_IN_FLIGHT` steps ahead of the device, so that a stop signal is acted on within
+that many steps (not a whole logging window of queued steps: on 2 CPU cores, 25 steps of
+~7 s, about 3 minutes, measured 2026-12-21) and the progress bar counts finished steps.
+"""
 
 from __future__ import annotations
 
+import collections
 import logging
 import os
 from pathlib import Path
@@ -26,9 +33,33 @@ from ctmvs_jax.weights import init_variables, load_variables
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["maybe_initialize_distributed", "device_arrays", "example_inputs", "BatchSizeError",
+__all__ = ["STEPS_IN_FLIGHT", "StepsInFlight", "maybe_initialize_distributed", "device_arrays", "example_inputs", "BatchSizeError",
            "per_device_batch_size", "TrainingSetup", "setup_training", "evaluate",
            "train_and_evaluate"]
+
+
+STEPS_IN_FLIGHT = 2
+"""Train steps dispatched but not finished, at most: one running and the next queued behind it,
+so that the host prepares step ``i + 1`` while the device runs step ``i``."""
+
+
+class StepsInFlight:
+    """A bound on asynchronously dispatched work: :meth:`add` records one step's outputs and,
+    past ``limit`` outstanding steps, waits for the oldest to finish."""
+
+    def __init__(self, limit: int = STEPS_IN_FLIGHT):
+        if limit < 1:
+            raise ValueError(f"StepsInFlight: limit must be >= 1, got {limit}")
+        self.limit = limit
+        self._pending = collections.deque()
+
+    def add(self, outputs) -> None:
+        self._pending.append(outputs)
+        while len(self._pending) > self.limit:
+            jax.block_until_ready(self._pending.popleft())
+
+    def __len__(self) -> int:
+        return len(self._pending)
 
 
 def maybe_initialize_distributed() -> bool:
@@ -254,12 +285,14 @@ def train_and_evaluate(config: Config, workdir: str | os.PathLike, *, resume: bo
                       int(unreplicate(state.skipped_steps)))
     failed = True
     try:
+        in_flight = StepsInFlight()
         with StopRequest() as stop:
             if tcfg.validate_at_start and iteration == 0:
                 validate(state, 0)
             while iteration < total and result["interrupted"] is None:
                 for batch in train_pipe:
                     state, metrics, preview = steps.train_step(state, device_arrays(batch))
+                    in_flight.add(metrics)
                     iteration += 1
                     checkpoints.check_errors()  # a failed background save stops the run here
                     log.step(iteration, metrics, state.skipped_steps, last=iteration == total)
