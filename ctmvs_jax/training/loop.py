@@ -5,7 +5,7 @@ and data position, clean stops on SIGTERM / Ctrl-C).
 JAX dispatches steps asynchronously; :class:`StepsInFlight` keeps the loop at most
 :data:`STEPS_IN_FLIGHT` steps ahead of the device, so that a stop signal is acted on within
 that many steps (not a whole logging window of queued steps: on 2 CPU cores, 25 steps of
-~7 s, about 3 minutes, measured 2026-12-21) and the progress bar counts finished steps.
+~7 s, about 3.5 minutes, measured 2026-12-21) and the progress bar counts finished steps.
 """
 
 from __future__ import annotations
@@ -33,14 +33,15 @@ from ctmvs_jax.weights import init_variables, load_variables
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["STEPS_IN_FLIGHT", "StepsInFlight", "maybe_initialize_distributed", "device_arrays", "example_inputs", "BatchSizeError",
-           "per_device_batch_size", "TrainingSetup", "setup_training", "evaluate",
-           "train_and_evaluate"]
+__all__ = ["STEPS_IN_FLIGHT", "StepsInFlight", "maybe_initialize_distributed", "device_arrays",
+           "example_inputs", "BatchSizeError", "per_device_batch_size", "TrainingSetup",
+           "setup_training", "evaluate", "train_and_evaluate"]
 
 
 STEPS_IN_FLIGHT = 2
-"""Train steps dispatched but not finished, at most: one running and the next queued behind it,
-so that the host prepares step ``i + 1`` while the device runs step ``i``."""
+"""Train steps dispatched but not finished, at most: after dispatching step ``i + 1`` the loop
+waits for step ``i - 1``, so step ``i`` runs while ``i + 1`` is queued and the host prepares
+``i + 2``."""
 
 
 class StepsInFlight:
