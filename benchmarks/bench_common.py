@@ -1,4 +1,5 @@
-"""Helpers shared by the benchmarks: a synthetic camera rig and peak-memory measurement.
+"""Helpers shared by the benchmarks: a synthetic camera rig, peak-memory measurement and the
+plot scripts' figure layout.
 
 ``bench_model`` and ``bench_train`` both import this module (and ``bench_model`` runs its
 training configuration through ``bench_train.run_one``), so that no benchmark imports another
@@ -67,3 +68,29 @@ def reset_peak_rss() -> bool:
         return True
     except OSError:
         return False
+
+
+def panel_figure(titles, xlabel):
+    """A row of ``len(titles)`` plot panels, each titled, with ``xlabel`` and a light grid (the
+    layout of ``plot_training`` and ``plot_heldout``): ``(figure, axes)``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(titles), figsize=(5.2 * len(titles), 3.6), dpi=110,
+                             squeeze=False)
+    axes = list(axes[0])
+    for ax, title in zip(axes, titles):
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel(xlabel)
+        ax.grid(alpha=0.3)
+    return fig, axes
+
+
+def save_figure(fig, axes, out):
+    """The legend on the first panel, then ``fig`` as ``out`` (its folder created)."""
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)

@@ -39,24 +39,15 @@ def read_heldout(path: Path) -> dict[str, float]:
 
 
 def plot(points: dict[str, list[tuple[float, dict]]], xlabel: str, out: Path) -> None:
-    import matplotlib
+    from bench_common import panel_figure, save_figure  # benchmarks/ is on sys.path
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(PANELS), figsize=(5.2 * len(PANELS), 3.6), dpi=110)
-    for ax, (key, title, bar) in zip(axes, PANELS):
+    fig, axes = panel_figure([title for _, title, _ in PANELS], xlabel)
+    for ax, (key, _, bar) in zip(axes, PANELS):
         for label, series in points.items():
             series = sorted(series)
             ax.plot([x for x, _ in series], [m[key] for _, m in series], marker="o", label=label)
         ax.axhline(bar, color="grey", linestyle="--", linewidth=1)
-        ax.set_title(title, fontsize=10)
-        ax.set_xlabel(xlabel)
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
+    save_figure(fig, axes, out)
 
 
 def main(argv=None) -> int:

@@ -35,26 +35,17 @@ def read_log(path: Path) -> list[tuple[int, dict[str, float]]]:
 
 
 def plot(runs: dict[str, list], out: Path) -> None:
-    import matplotlib
+    from bench_common import panel_figure, save_figure  # benchmarks/ is on sys.path
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(PANELS), figsize=(5.2 * len(PANELS), 3.6), dpi=110)
-    for ax, (key, title) in zip(axes, PANELS):
+    fig, axes = panel_figure([title for _, title in PANELS], "iteration")
+    for ax, (key, _) in zip(axes, PANELS):
         for label, points in runs.items():
             xs = [i for i, m in points if key in m]
             ax.plot(xs, [m[key] for _, m in points if key in m], marker="o", ms=3, label=label)
-        ax.set_title(title, fontsize=10)
-        ax.set_xlabel("iteration")
-        ax.grid(alpha=0.3)
     errors = [m[PANELS[0][0]] for points in runs.values() for _, m in points if PANELS[0][0] in m]
     if errors and max(errors) > 3 * min(errors):  # a log axis only where it spans a wide range
         axes[0].set_yscale("log")
-    axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
+    save_figure(fig, axes, out)
 
 
 def main(argv=None) -> int:
