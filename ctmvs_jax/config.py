@@ -174,6 +174,8 @@ class DataConfig:
       stream_length: samples per epoch of the on-the-fly synthetic data (``dataset="synthetic"``,
         a fresh scene per sample).
       stream_val_length: samples of the synthetic data's held-out validation split.
+      stream_seed: shifts the synthetic training scenes (not validation's) so that a run started
+        from another run's weights sees scenes that run never saw; in [0, 100).
     """
 
     dataset: str = "dtu"
@@ -196,6 +198,7 @@ class DataConfig:
     prefetch: int = 4
     stream_length: int = 100_000
     stream_val_length: int = 48
+    stream_seed: int = 0
 
     def __post_init__(self):
         _require(self.dataset in DATASETS, "data.dataset", self.dataset, f"one of {DATASETS}")
@@ -209,16 +212,13 @@ class DataConfig:
             _require(value >= 32 and value % 32 == 0, f"data.{name}", value,
                      "a positive multiple of 32 (the 3D U-Net halves the image three times at "
                      "the coarsest stage)")
-        for name in ("max_h", "max_w"):
-            _require(getattr(self, name) >= 32, f"data.{name}", getattr(self, name), ">= 32")
         _require(self.tnt_split in ("intermediate", "advanced"), "data.tnt_split", self.tnt_split,
                  "'intermediate' or 'advanced'")
         _require(self.tnt_cams in ("cams", "cams_1"), "data.tnt_cams", self.tnt_cams,
                  "'cams' or 'cams_1'")
-        _require(self.num_workers >= 0, "data.num_workers", self.num_workers, ">= 0")
-        _require(self.prefetch >= 1, "data.prefetch", self.prefetch, ">= 1")
-        for name in ("stream_length", "stream_val_length"):
-            _require(getattr(self, name) >= 1, f"data.{name}", getattr(self, name), ">= 1")
+        for name, least in (("max_h", 32), ("max_w", 32), ("num_workers", 0), ("prefetch", 1),
+                            ("stream_length", 1), ("stream_val_length", 1), ("stream_seed", 0)):
+            _require(getattr(self, name) >= least, f"data.{name}", getattr(self, name), f">= {least}")
 
 
 @dataclass(frozen=True)

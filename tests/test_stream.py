@@ -103,3 +103,24 @@ def test_bad_arguments_are_named():
         SyntheticStream(3, 60, 96)
     with pytest.raises(ValueError, match="split"):
         SyntheticStream(3, 64, 96, split="test")
+
+
+def test_stream_seed_moves_training_scenes_only():
+    """``data.stream_seed`` gives a run training scenes another run never saw, keeps the
+    validation scenes, and is bounded so that training seeds never reach validation's."""
+    import dataclasses
+
+    from ctmvs_jax.config import ConfigError, get_preset
+    from ctmvs_jax.data.datasets import build_dataset
+    from ctmvs_jax.data.stream import MAX_BASE_SEED, VAL_SEED_BASE
+
+    data = dataclasses.replace(get_preset("synthetic").data, stream_seed=3)
+    train, val = build_dataset(data, "train"), build_dataset(data, "val")
+    assert (train.base_seed, val.base_seed) == (3, 0)
+    seen = range(data.stream_length * 40)  # 40 epochs of the preset
+    assert not {stream_seed("train", i, 3) for i in seen} & {stream_seed("train", i) for i in seen}
+    assert stream_seed("train", 10_000_000, MAX_BASE_SEED - 1) < VAL_SEED_BASE
+    with pytest.raises(ValueError, match="data.stream_seed"):
+        build_dataset(dataclasses.replace(data, stream_seed=MAX_BASE_SEED), "train")
+    with pytest.raises(ConfigError, match="data.stream_seed"):
+        dataclasses.replace(data, stream_seed=-1)

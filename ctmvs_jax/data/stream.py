@@ -37,10 +37,12 @@ from .scene import DTU_DEPTH_INTERVAL, DTU_DEPTH_MIN
 from .textures import texture_atlas
 
 __all__ = ["SyntheticStream", "stream_seed", "random_primitives", "random_rig",
-           "VAL_SEED_BASE"]
+           "VAL_SEED_BASE", "MAX_BASE_SEED"]
 
 # Validation seeds start here; training seeds are ``base + index`` below it.
 VAL_SEED_BASE = 1 << 30
+SEED_STRIDE = 10_000_019  # training seeds of base_seed b: b * SEED_STRIDE + index
+MAX_BASE_SEED = 100  # the last base's seeds stay below VAL_SEED_BASE for its first 70 M indices
 SLOTS = {ELLIPSOID: 4, BOX: 5, CYLINDER: 5}  # fixed, so one compiled renderer serves every scene
 DTU_SWEEP = (DTU_DEPTH_MIN, DTU_DEPTH_INTERVAL * 1.06)  # DTU's sweep, interval x1.06 (mm)
 MIN_VALID_FRACTION = 0.35
@@ -49,7 +51,7 @@ MIN_VALID_FRACTION = 0.35
 def stream_seed(split: str, index: int, base_seed: int = 0) -> int:
     """The scene seed of sample ``index`` of ``split`` ("train" or "val")."""
     offset = VAL_SEED_BASE if split == "val" else 0
-    return int(offset + base_seed * 10_000_019 + index) % (1 << 62)
+    return int(offset + base_seed * SEED_STRIDE + index) % (1 << 62)
 
 
 def _rotation(axis: int, angle: float) -> np.ndarray:
@@ -196,6 +198,10 @@ class SyntheticStream:
         if height % 32 or width % 32 or height <= 0 or width <= 0:
             raise ValueError(f"SyntheticStream: height and width must be positive multiples of "
                              f"32, got {height}x{width}")
+        if not 0 <= base_seed < MAX_BASE_SEED:
+            raise ValueError(f"SyntheticStream: base_seed (data.stream_seed) must be in [0, "
+                             f"{MAX_BASE_SEED}): larger shifts reach the validation seeds; got "
+                             f"{base_seed}")
         if num_views < 2 or length < 1 or num_depth < 1:
             raise ValueError(f"SyntheticStream: expected num_views >= 2, length >= 1 and "
                              f"num_depth >= 1, got {num_views}, {length}, {num_depth}")
