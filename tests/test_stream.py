@@ -115,8 +115,10 @@ def test_stream_seed_moves_training_scenes_only():
     from ctmvs_jax.data.stream import MAX_BASE_SEED, VAL_SEED_BASE
 
     data = dataclasses.replace(get_preset("synthetic").data, stream_seed=3)
-    train, val = build_dataset(data, "train"), build_dataset(data, "val")
-    assert (train.base_seed, val.base_seed) == (3, 0)
+    assert build_dataset(data, "train").base_seed == 3
+    val = SyntheticStream(N, H, W, split="val", length=1, base_seed=3)
+    np.testing.assert_array_equal(val[0]["images"],
+                                  SyntheticStream(N, H, W, split="val", length=1)[0]["images"])
     seen = range(data.stream_length * 40)  # 40 epochs of the preset
     assert not {stream_seed("train", i, 3) for i in seen} & {stream_seed("train", i) for i in seen}
     assert stream_seed("train", 10_000_000, MAX_BASE_SEED - 1) < VAL_SEED_BASE

@@ -465,12 +465,9 @@ def build_dataset(config: DataConfig, split: str = "train", **kwargs) -> MVSData
     kind = config.dataset
     if kind == "synthetic" and split in ("train", "val"):
         from .stream import SyntheticStream
-        train = split == "train"
-        # Only the training scenes move with stream_seed: validation stays the held-out set.
         return SyntheticStream(config.num_views, config.height, config.width, split,
-                               config.stream_length if train else config.stream_val_length,
-                               base_seed=config.stream_seed if train else 0,
-                               num_depth=config.num_depth)
+                               config.stream_length if split == "train" else config.stream_val_length,
+                               base_seed=config.stream_seed, num_depth=config.num_depth)
     if kind == "dtu":
         if split == "test":
             return MVSEvalDataset(config, "test", **kwargs)

@@ -49,9 +49,11 @@ MIN_VALID_FRACTION = 0.35
 
 
 def stream_seed(split: str, index: int, base_seed: int = 0) -> int:
-    """The scene seed of sample ``index`` of ``split`` ("train" or "val")."""
-    offset = VAL_SEED_BASE if split == "val" else 0
-    return int(offset + base_seed * SEED_STRIDE + index) % (1 << 62)
+    """The scene seed of sample ``index`` of ``split`` ("train" or "val"); ``base_seed`` shifts
+    the training seeds only, so every run validates on the same held-out scenes."""
+    if split == "val":
+        return VAL_SEED_BASE + index
+    return int(base_seed * SEED_STRIDE + index) % (1 << 62)
 
 
 def _rotation(axis: int, angle: float) -> np.ndarray:
@@ -185,7 +187,8 @@ class SyntheticStream:
     Args:
       num_views: views per sample; height, width: image size (multiples of 32).
       split: "train" or "val" (held-out seeds); length: samples per epoch.
-      base_seed: shifts the training seeds (different runs see different scenes).
+      base_seed: shifts the training seeds (different runs see different scenes); the
+        validation scenes are the same for every base.
       num_depth: planes of the sweep; dtu_sweep_fraction: share of samples with DTU's sweep.
       supersample: rays per pixel side of the images (:data:`~ctmvs_jax.data.render.SUPERSAMPLE`).
     """
