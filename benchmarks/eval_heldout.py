@@ -9,7 +9,10 @@ demo's, 1), evaluated as ``eval.py --demo`` does (the synthetic preset, normal f
     python benchmarks/eval_heldout.py --checkpoint ctmvs_jax/assets/ctmvsnet_synthetic.npz \\
         --seeds 11,12,13,14,15,16 --views 3,5 --size 128x160 --out /tmp/heldout
 
-(The README's "Evaluated with 5 views per depth map" table.)
+(The README's "Evaluated with 5 views per depth map" table.) ``--set section.field=value``
+overrides the demo config for both clouds, e.g. ``--set fusion.thres_view=4``: the GT-depth
+cloud goes through the same fusion, so the ratio compares like with like (the README's fusion
+thresholds table).
 """
 
 from __future__ import annotations
@@ -26,6 +29,9 @@ def main(argv=None) -> int:
     parser.add_argument("--views", default="3,5")
     parser.add_argument("--size", default="128x160", metavar="HxW")
     parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="SECTION.FIELD=VALUE",
+                        help="config override for both clouds (repeatable), e.g. fusion.thres_view=4")
     args = parser.parse_args(argv)
 
     from ctmvs_jax.compilation import set_cpu_xla_flags
@@ -44,17 +50,22 @@ def main(argv=None) -> int:
         root, scan = scene_dir / "data", f"scan{seed}"
         if not (root / scan).is_dir():
             demo.make_demo_scene(root, seed=seed, height=height, width=width)
-        fusion = demo.demo_config(root, height, width).fusion
-        gt = demo.gt_depth_cloud(root, scan, fusion, scene_dir / "gt_depth")
+        fusion = demo.demo_config(root, height, width, args.overrides).fusion
+        suffix = "".join(f"_{o}" for o in args.overrides)  # one output folder per setting
+        gt_dir = scene_dir / f"gt_depth{suffix}"
+        gt_dir.mkdir(parents=True, exist_ok=True)
+        gt = demo.gt_depth_cloud(root, scan, fusion, gt_dir)
         for views in (int(v) for v in args.views.split(",")):
-            config = demo.demo_config(root, height, width, [f"eval.num_views={views}"])
+            config = demo.demo_config(root, height, width,
+                                      [*args.overrides, f"eval.num_views={views}"])
             summary = run_evaluation(
-                config, scene_dir / f"views{views}", variables=None, predictor=predictor,
+                config, scene_dir / f"views{views}{suffix}", variables=None, predictor=predictor,
                 fusion_config=config.fusion, scans=[scan], progress=False, overwrite=True)
             record = summary["per_scan"][scan]
             overall, gt_overall = record["metrics"]["overall"], gt["metrics"]["overall"]
             print(json.dumps({
                 "seed": seed, "size": args.size, "views": views, "checkpoint": args.checkpoint,
+                "overrides": args.overrides,
                 "within_4mm": record["depth_metrics"]["within_4"],
                 "abs_err_mm": record["depth_metrics"]["abs_err"],
                 "accuracy_mm": record["metrics"]["accuracy"],
