@@ -17,8 +17,9 @@ undistortion). Checks:
   independently of the network;
 - ``eval.py`` with the shipped checkpoint on the converted scene (the ``synthetic`` preset:
   96x160 for these 320x255 undistorted images, 3 consistent views to fuse) gives a cloud whose
-  median distance to the GT cloud is under 10 % of the scene size: measured 3.3 % with the
-  current (weak) checkpoint, 105 % with every sweep 1.8x too deep (a wrong depth range). The
+  median distance to the GT cloud is under 10 % of the scene size: measured 0.43 % with the
+  checkpoint shipped since 2026-12-21 (3.3 % with the 320-iteration one before it), 105 % with
+  every sweep 1.8x too deep (a wrong depth range). The
   network is the weakest link here, so the bound is loose; the cameras are checked tightly
   through the GT depth maps above;
 - the errors: pycolmap missing, fewer than 3 photos, mixed sizes, no overlap, too few images
@@ -191,7 +192,7 @@ def test_eval_on_the_converted_scene_gives_a_cloud_on_the_gt(sfm, converted, tmp
                           capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-4000:]
     points = np.asarray(trimesh.load(out / "scan1.ply").vertices)
-    assert len(points) >= 500, len(points)  # measured 6784
+    assert len(points) >= 500, len(points)  # measured 83,367 (6,784 with the 320-iteration model)
     distances = cloud_distances(points, converted) / converted["size"]
     assert np.median(distances) < 0.10, np.median(distances)
 
