@@ -52,9 +52,7 @@ def main(argv=None) -> int:
             demo.make_demo_scene(root, seed=seed, height=height, width=width)
         fusion = demo.demo_config(root, height, width, args.overrides).fusion
         suffix = "".join(f"_{o}" for o in args.overrides)  # one output folder per setting
-        gt_dir = scene_dir / f"gt_depth{suffix}"
-        gt_dir.mkdir(parents=True, exist_ok=True)
-        gt = demo.gt_depth_cloud(root, scan, fusion, gt_dir)
+        gt = demo.gt_depth_cloud(root, scan, fusion, scene_dir / f"gt_depth{suffix}")
         for views in (int(v) for v in args.views.split(",")):
             config = demo.demo_config(root, height, width,
                                       [*args.overrides, f"eval.num_views={views}"])
