@@ -539,11 +539,11 @@ def get_preset(name: str) -> Config:
 
     - ``dtu``: train N=5 at 512x640, 192 planes, interval x1.06; eval N=5 at most 864x1152,
       gipuma fusion. The loss is CE only (``loss.fm_weight=0``), not the paper's CE + 1.2 FM:
-      measured on the ``synthetic`` stream (README, "The loss, measured"; 1,000 iterations of
-      each), CE only ended at 65.5 mm / 5.1 % within 4 mm, CE + FM in the paper's form at
-      65.9 / 4.0 and in the official form at 66.1 / 3.8, and the paper's form drives the total
-      loss negative (about -100) by lowering the feature ratio where the error is large. The
-      paper's loss: ``--set loss.fm_weight=1.2`` (its form and clamp are the defaults).
+      on the ``synthetic`` stream (README, "The loss, measured") CE only ended 1,000 iterations
+      at 65.5 mm / 5.1 % within 4 mm, CE + FM at 65.9 / 4.0 (the paper's form; its loss goes
+      negative) and 66.1 / 3.8 (the official form), and the official form fine-tuning the
+      shipped weights lost 2.7 points within 4 mm in 400 iterations. The paper's loss:
+      ``--set loss.fm_weight=1.2`` (its form and clamp are the defaults).
     - ``blendedmvs``: fine-tune N=4 at 576x768, lr 2e-4, x0.5 after epochs 6, 10, 14.
     - ``tnt``: N=10, interval x1.0, full resolution (long side 1920), dynamic fusion.
     - ``synthetic``: a CPU-sized recipe on fresh rendered scenes (:mod:`ctmvs_jax.data.stream`),
