@@ -61,6 +61,10 @@ def main():
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="model.FIELD=VALUE", help="model config override (repeatable)")
     args = parser.parse_args()
+    kinds = args.modules.split(",")
+    unknown = sorted(set(kinds) - set(DIFFERENTIATED))
+    if unknown:
+        parser.error(f"--modules: unknown {unknown}; expected any of {sorted(DIFFERENTIATED)}")
 
     from ctmvs_jax.compilation import set_cpu_xla_flags
 
@@ -85,10 +89,6 @@ def main():
     base = {"bench": "train_parts", "config": args.config, "device": device.platform,
             "device_kind": device.device_kind}
 
-    kinds = args.modules.split(",")
-    unknown = sorted(set(kinds) - set(DIFFERENTIATED))
-    if unknown:
-        parser.error(f"--modules: unknown {unknown}; expected any of {sorted(DIFFERENTIATED)}")
     top_level_only = set(kinds) <= set(TOP_LEVEL)
     calls = []
 
