@@ -12,7 +12,9 @@ demo's, 1), evaluated as ``eval.py --demo`` does (the synthetic preset, normal f
 (The README's "Evaluated with 5 views per depth map" table.) ``--set section.field=value``
 overrides the demo config for both clouds, e.g. ``--set fusion.thres_view=4``: the GT-depth
 cloud goes through the same fusion, so the ratio compares like with like (the README's fusion
-thresholds table).
+thresholds table). A ``model.*`` override changes the network for the model's cloud only, e.g.
+``--set model.depth_interval_ratios=4,2,0.5`` (stage 2's planes twice as far apart: it reaches
+twice as far from stage 1's depth).
 """
 
 from __future__ import annotations
@@ -40,10 +42,13 @@ def main(argv=None) -> int:
     from ctmvs_jax import demo, weights
     from ctmvs_jax.config import get_preset
     from ctmvs_jax.evaluation import run_evaluation
+    from ctmvs_jax.overrides import apply_overrides
     from ctmvs_jax.predictor import Predictor
 
     height, width = (int(x) for x in args.size.split("x"))
-    model = get_preset("synthetic").model  # the view count changes the data, not the network
+    # The view count changes the data, not the network; ``model.*`` overrides (e.g. the
+    # hypotheses per stage) change the network that reads the checkpoint.
+    model = apply_overrides(get_preset("synthetic"), args.overrides).model
     predictor = Predictor(weights.read_weights(args.checkpoint, model).variables, model)
     for seed in (int(s) for s in args.seeds.split(",")):
         scene_dir = args.out / f"seed{seed}_{args.size}"

@@ -22,6 +22,7 @@ from typing import Mapping
 import jax
 import jax.numpy as jnp
 
+from ctmvs_jax.config import FM_FORMS
 from ctmvs_jax.data.samples import STAGES
 from ctmvs_jax.geometry import MIN_PROJECTED_DEPTH, bilinear_sample, compose_projection
 
@@ -222,6 +223,9 @@ def feature_metric_loss(depth_pred: jax.Array, depth_gt: jax.Array, mask: jax.Ar
     Returns:
       scalar loss.
     """
+    if form not in FM_FORMS:  # before the weight's warps, which run op by op outside jit
+        raise ValueError(f"feature_metric_loss: form must be one of {', '.join(FM_FORMS)}, "
+                         f"got {form!r}")
     weight, has_view = feature_metric_weight(depth_pred, feature_ori, feature_amt, src_depths,
                                              src_masks, proj_matrices, clamp, eps)
     depth_pred = jax.lax.stop_gradient(depth_pred.astype(jnp.float32))
@@ -230,11 +234,8 @@ def feature_metric_loss(depth_pred: jax.Array, depth_gt: jax.Array, mask: jax.Ar
     valid = ((mask > 0.5) & has_view).astype(jnp.float32)
     if form == "paper":
         error = jnp.abs(depth_pred - depth_gt)
-    elif form == "hybrid":
-        error = smooth_l1(depth_pred - depth_gt)
     else:
-        raise ValueError(f"feature_metric_loss: form must be 'paper', 'hybrid' or 'official', "
-                         f"got {form!r}")
+        error = smooth_l1(depth_pred - depth_gt)
     return jnp.mean(_masked_image_mean(weight * error, valid, CE_LOG_EPS))
 
 
