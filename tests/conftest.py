@@ -1,13 +1,32 @@
-"""Test configuration: full-precision float32 everywhere, repo-relative paths."""
+"""Test configuration: full-precision float32 everywhere, one compilation cache per session,
+repo-relative paths."""
 
+import atexit
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
 
+# One persistent compilation cache for the whole test session, in a fresh temporary folder:
+# pytest's first process creates it (and removes it at exit), its xdist workers and every
+# subprocess a test starts inherit it through the environment (JAX reads
+# JAX_COMPILATION_CACHE_DIR at import; the CLIs read CTMVS_JAX_CACHE_DIR). A program compiled
+# once -- the initialiser each training set-up compiles and drops, a CLI's forward -- is then
+# read back from disk by the next test that builds it, and the user's ~/.cache/ctmvs_jax/xla is
+# never written. Entries are keyed by the HLO and the devices, so a hit is the same executable.
+SESSION_CACHE_ENV = "CTMVS_JAX_TEST_SESSION_CACHE"
+if SESSION_CACHE_ENV not in os.environ:
+    os.environ[SESSION_CACHE_ENV] = tempfile.mkdtemp(prefix="ctmvs_jax_test_xla_")
+    atexit.register(shutil.rmtree, os.environ[SESSION_CACHE_ENV], ignore_errors=True)
+os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ[SESSION_CACHE_ENV]
+os.environ["CTMVS_JAX_CACHE_DIR"] = os.environ[SESSION_CACHE_ENV]
+
 import jax  # noqa: E402
 
 jax.config.update("jax_default_matmul_precision", "highest")
+jax.config.update("jax_compilation_cache_dir", os.environ[SESSION_CACHE_ENV])  # if imported before
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DIR = REPO_ROOT.parent / "shared"
