@@ -9,12 +9,15 @@
   recovery, failed saves surfaced, resume refused on changed settings);
 - :mod:`.preemption`: SIGTERM / Ctrl-C -> save and stop;
 - :mod:`.summaries`: TensorBoard scalars and images, the training log;
-- :mod:`.loop`: set-up, validation and :func:`train_and_evaluate`.
+- :mod:`.loop`: set-up, validation and :func:`train_and_evaluate`;
+- :mod:`.batch_norm`: BatchNorm statistics re-estimated after training (the shipped weights').
 
 Data flows: config -> :func:`setup_training` (data pipelines, :mod:`ctmvs_jax.weights`, steps)
 -> :func:`train_and_evaluate` (steps over batches; summaries; checkpoints).
 """
 
+from .batch_norm import (average_batch_stats, recalibrate_batch_stats,
+                         recalibrate_checkpoint)
 from .checkpoints import (BEST_METRIC, RESUMABLE_FIELDS, Checkpoints, ConfigChangedError,
                           RunError, check_workdir, config_differences)
 from .loop import (STEPS_IN_FLIGHT, BatchSizeError, StepsInFlight, TrainingSetup,
@@ -36,5 +39,5 @@ __all__ = [
     "ConfigChangedError", "check_workdir", "config_differences", "StopRequest", "SummaryWriter",
     "TrainingLog", "depth_images", "sample_images", "maybe_initialize_distributed",
     "TrainingSetup", "setup_training", "evaluate", "train_and_evaluate", "STEPS_IN_FLIGHT",
-    "StepsInFlight",
+    "StepsInFlight", "average_batch_stats", "recalibrate_batch_stats", "recalibrate_checkpoint",
 ]
