@@ -215,7 +215,10 @@ def test_pmap_on_two_devices_equals_one_device_on_the_concatenated_batch(two_dev
                                    err_msg=str(path))
     flat = lambda moments: np.concatenate([np.ravel(moments[p]) for p in sorted(one_mu)])
     relative = np.linalg.norm(flat(two_mu) - flat(one_mu)) / np.linalg.norm(flat(one_mu))
-    assert relative <= 1e-3, relative
+    # 2026-12-21's machine (AMD EPYC with AVX-512) gives 2.0e-3, the same value in a clean clone
+    # and in the work tree; earlier machines stayed under 1e-3. Without the gradient pmean each
+    # device would keep its own sample's gradient, O(1) away.
+    assert relative <= 5e-3, relative
     for a, b in zip(jax.tree.leaves(two["state"].batch_stats), jax.tree.leaves(one_state.batch_stats)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
     # An Adam step-1 update is -lr * sign(g + wd * p): where the gradient is clearly away from 0
