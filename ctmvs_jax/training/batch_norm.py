@@ -61,6 +61,11 @@ CALLS = {"last": 0.0, "all": PROBE_DECAY}
 UpdateFn = Callable[[Any, Any, Mapping], Any]
 
 
+def _require_calls(calls: str, where: str) -> None:
+    if calls not in CALLS:
+        raise ValueError(f"{where}: calls must be one of {sorted(CALLS)}, got {calls!r}")
+
+
 def _calls_per_batch(from_zero, from_one, decay: float) -> Any:
     """``G`` per statistic from ``d^G = from_one - from_zero`` (channel-averaged); 0 for a
     layer the forward does not call (the official code's dead branches). With ``decay = 0``
@@ -142,9 +147,7 @@ def recalibrate_batch_stats(model_config: CTMVSNetConfig, variables: Mapping,
     Returns:
       ``({"params": unchanged, "batch_stats": averaged}, info)``.
     """
-    if calls not in CALLS:
-        raise ValueError(f"recalibrate_batch_stats: calls must be one of {sorted(CALLS)}, got "
-                         f"{calls!r}")
+    _require_calls(calls, "recalibrate_batch_stats")
     model = CTMVSNet(dataclasses.replace(model_config, bn_momentum=CALLS[calls]))
 
     @jax.jit
@@ -174,15 +177,12 @@ def recalibrate_checkpoint(checkpoint: str | os.PathLike, out: str | os.PathLike
 
     Returns ``info`` of :func:`average_batch_stats` plus the settings.
     """
-    if calls not in CALLS:
-        raise ValueError(f"recalibrate_checkpoint: calls must be one of {sorted(CALLS)}, got "
-                         f"{calls!r}")
     from ctmvs_jax import weights
     from ctmvs_jax.data import Pipeline, build_dataset
 
+    _require_calls(calls, "recalibrate_checkpoint")
     if num_batches < 1:
         raise ValueError(f"recalibrate_checkpoint: num_batches must be >= 1, got {num_batches}")
-    variables = weights.load_variables(checkpoint, config.model)
     dataset = build_dataset(config.data, "train")
     pipeline = Pipeline(dataset, batch_size_per_device=config.train.batch_size, num_devices=1,
                         shuffle=True, seed=config.train.seed, drop_last=True,
@@ -191,6 +191,8 @@ def recalibrate_checkpoint(checkpoint: str | os.PathLike, out: str | os.PathLike
     if num_batches > pipeline.steps_per_epoch:
         raise ValueError(f"recalibrate_checkpoint: {num_batches} batches asked, the training data "
                          f"has {pipeline.steps_per_epoch} (data.stream_length / data.root)")
+    # The settings are checked above, before the weights are read (a template build).
+    variables = weights.load_variables(checkpoint, config.model)
     batches = ({k: jax.tree.map(lambda x: x[0], batch[k])
                 for k in ("images", "proj_matrices", "depth_values")}
                for batch in itertools.islice(iter(pipeline), num_batches))
