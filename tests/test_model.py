@@ -1,4 +1,10 @@
-"""The cascade end to end: shapes for several N/H/W, size errors, jit and grad."""
+"""The cascade end to end: shapes for several N/H/W, size errors, bfloat16 compute.
+
+Gradients through the whole model are tested where a train step is compiled anyway (each
+compile of the whole model's gradient costs minutes of the suite): that every parameter but
+the official dead branches moves in one step (``test_train.py``), finite and equal in both op
+forms (``test_backends.py``), and close in bfloat16 (``test_bfloat16.py``).
+"""
 
 import functools
 
@@ -114,27 +120,6 @@ def test_config_channel_counts_follow_ndepths_and_features():
     assert dfga["conv0_1_0"]["conv"]["kernel"].shape == (3, 3, 8 * 8, 8)
     with pytest.raises(ValueError, match="multiple of 8"):
         CTMVSNetConfig(ndepths=(48, 32, 4))
-
-
-def test_jit_and_grad_through_the_whole_model():
-    model = CTMVSNet(SMALL)
-    images, proj, dv = _inputs(1, 3, 32, 32)
-    variables = jax.jit(model.init)(jax.random.PRNGKey(0), images, proj, dv)
-
-    def loss(params):
-        out, _ = model.apply({"params": params, "batch_stats": variables["batch_stats"]},
-                             images, proj, dv, train=True, mutable=["batch_stats"])
-        return sum(-jnp.log(out[f"stage{s}"]["prob_volume"][:, 0] + 1e-6).mean() for s in (1, 2, 3))
-
-    assert all(leaf.dtype == jnp.float32 for leaf in jax.tree_util.tree_leaves(variables))
-    value, grads = jax.jit(jax.value_and_grad(loss))(variables["params"])
-    assert np.isfinite(float(value))
-    leaves = jax.tree_util.tree_leaves_with_path(grads)
-    assert all(np.isfinite(np.asarray(g)).all() for _, g in leaves)
-    # gradient reaches FeatureNet, AMT, the weight nets, DFGA and the U-Nets
-    norms = {jax.tree_util.keystr(p[:2]): float(jnp.abs(g).sum()) for p, g in leaves}
-    for prefix in ("feature", "AMT", "DepthNet", "cost_regularization_2"):
-        assert any(prefix in k and v > 0 for k, v in norms.items()), prefix
 
 
 def test_bfloat16_compute_keeps_float32_params(small):
