@@ -219,8 +219,10 @@ def test_pmap_on_two_devices_equals_one_device_on_the_concatenated_batch(two_dev
     # machines stayed under 1e-3. Where it lives (the moments dumped, 2026-12-22): the cost
     # U-Nets agree to 6e-7-5e-5 and DepthNet to 1e-4 (so both runs built the same stage
     # hypotheses: fixing them would not change this), AMT to 5e-4, the stage-2 feature head and
-    # the trunk under it to 2-6e-3, the stage-1/3 heads to 2-3e-5. Without the gradient pmean
-    # each device would keep its own sample's gradient, O(1) away.
+    # the trunk under it to 2-6e-3, the stage-1/3 heads to 2-3e-5. With fm_weight=0 the whole
+    # is 4.8e-4: the FM term carries it (in the feature network its gradient is ~100x the CE's,
+    # through clipped ratios). Without the gradient pmean each device would keep its own
+    # sample's gradient, O(1) away.
     assert relative <= 5e-3, relative
     for a, b in zip(jax.tree.leaves(two["state"].batch_stats), jax.tree.leaves(one_state.batch_stats)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
