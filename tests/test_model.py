@@ -2,8 +2,9 @@
 
 Gradients through the whole model are tested where a train step is compiled anyway (each
 compile of the whole model's gradient costs minutes of the suite): that every parameter but
-the official dead branches moves in one step (``test_train.py``), finite and equal in both op
-forms (``test_backends.py``), and close in bfloat16 (``test_bfloat16.py``).
+the official dead branches moves in one step and that loss and gradient norm are finite
+(``test_train.py``), that both op forms give the same step (``test_backends.py``), and that
+bfloat16 gradients are finite and close to float32's (``test_bfloat16.py``).
 """
 
 import functools

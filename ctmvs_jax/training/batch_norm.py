@@ -49,6 +49,7 @@ import numpy as np
 
 from ctmvs_jax.config import Config, CTMVSNetConfig
 from ctmvs_jax.model import CTMVSNet
+from ctmvs_jax.training.steps import model_inputs
 
 __all__ = ["PROBE_DECAY", "CALLS", "average_batch_stats", "recalibrate_batch_stats",
            "recalibrate_checkpoint"]
@@ -157,8 +158,7 @@ def recalibrate_batch_stats(model_config: CTMVSNetConfig, variables: Mapping,
         return updates["batch_stats"]
 
     def update_fn(params, batch_stats, batch):
-        return update(params, batch_stats, batch["images"], batch["proj_matrices"],
-                      batch["depth_values"])
+        return update(params, batch_stats, *model_inputs(batch))
 
     stats, info = average_batch_stats(update_fn, variables["params"], variables["batch_stats"],
                                       batches, decay=CALLS[calls], progress=progress,
@@ -193,8 +193,8 @@ def recalibrate_checkpoint(checkpoint: str | os.PathLike, out: str | os.PathLike
                          f"has {pipeline.steps_per_epoch} (data.stream_length / data.root)")
     # The settings are checked above, before the weights are read (a template build).
     variables = weights.load_variables(checkpoint, config.model)
-    batches = ({k: jax.tree.map(lambda x: x[0], batch[k])
-                for k in ("images", "proj_matrices", "depth_values")}
+    # One device: each pipeline batch's leading device axis is taken off.
+    batches = (jax.tree.map(lambda x: x[0], batch)
                for batch in itertools.islice(iter(pipeline), num_batches))
     new_variables, info = recalibrate_batch_stats(config.model, variables, batches, calls=calls,
                                                   progress=progress, total=num_batches)
