@@ -17,13 +17,20 @@ Usage::
 
     python benchmarks/bench_train_parts.py [--config 3-128-160] [--repeats 3] [--set model.x=y]
     python benchmarks/bench_train_parts.py --modules DFGA,DeconvBnReLU --no-step  # nested ones
+    python benchmarks/bench_train_parts.py --modules DeformConv2d --no-step  # the 9 DCN layers
+
+Nested modules are recorded from a forward without the remat options (same values); those
+called inside a scan over views (the cost volume's weight nets) cannot be, and are listed as
+skipped on stderr.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
+import sys
 import time
 
 from bench_train import CONFIGS, synthetic_batch  # benchmarks/ is on sys.path
@@ -100,8 +107,23 @@ def main():
                           jax.tree.map(jnp.asarray, dict(module.variables)), call_args, kwargs))
         return next_fun(*call_args, **kwargs)
 
+    # Nested modules are recorded without the remat options (same values): a call inside
+    # ``jax.checkpoint`` would hand its tracers to ``record``. The top-level modules keep them
+    # (they are timed as the step runs them). Calls inside the per-view scans still get
+    # tracers; those are reported and skipped.
+    recorder = model if top_level_only else CTMVSNet(dataclasses.replace(
+        config, remat_cost_regularizer=False, remat_feature_heads=False, remat_view_costs=False))
     with nn.intercept_methods(record):
-        model.apply(variables, *inputs, train=True, mutable=["batch_stats"])
+        recorder.apply(variables, *inputs, train=True, mutable=["batch_stats"])
+
+    def is_traced(call):
+        return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(call[3]))
+
+    skipped = sorted({call[0] for call in calls if is_traced(call)})
+    if skipped:
+        print(f"bench_train_parts: skipped the calls made inside a scan (their inputs are "
+              f"tracers): {', '.join(skipped)}", file=sys.stderr)
+        calls = [call for call in calls if not is_traced(call)]
 
     for index, (path, module, module_vars, call_args, kwargs) in enumerate(calls):
         positions = DIFFERENTIATED[type(module).__name__]
