@@ -119,11 +119,12 @@ def main():
     def is_traced(call):
         return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(call[3]))
 
-    skipped = sorted({call[0] for call in calls if is_traced(call)})
-    if skipped:
+    traced = [is_traced(call) for call in calls]
+    if any(traced):
+        skipped = sorted({call[0] for call, skip in zip(calls, traced) if skip})
         print(f"bench_train_parts: skipped the calls made inside a scan (their inputs are "
               f"tracers): {', '.join(skipped)}", file=sys.stderr)
-        calls = [call for call in calls if not is_traced(call)]
+        calls = [call for call, skip in zip(calls, traced) if not skip]
 
     for index, (path, module, module_vars, call_args, kwargs) in enumerate(calls):
         positions = DIFFERENTIATED[type(module).__name__]
