@@ -68,8 +68,7 @@ def _sample_projected(table, sample_y, sample_x, mask):
     def add_kernel_row(out, kernel_row):
         for kernel_col in range(dcn.KERNEL_SIZE):
             tap = kernel_row * dcn.KERNEL_SIZE + kernel_col
-            for row_step, col_step in dcn.CORNERS:
-                rows, inside, weight = dcn.corner_term(sample_y[tap], sample_x[tap], tap, row_step, col_step)
+            for rows, inside, weight in dcn.tap_corners(sample_y[tap], sample_x[tap], tap):
                 corner_weight = jnp.where(inside, weight * mask[tap], 0.0)
                 out = out + dcn.gather_rows(table, rows).astype(jnp.float32) * corner_weight[..., None]
         return out, None
@@ -101,15 +100,13 @@ def _sample_projected_bwd(residuals, out_grad):
 
     def tap_corner_dots(carry, tap):
         dots = []
-        for row_step, col_step in dcn.CORNERS:
-            rows, inside, _ = dcn.corner_term(sample_y[tap], sample_x[tap], tap, row_step, col_step)
+        for rows, inside, _ in dcn.tap_corners(sample_y[tap], sample_x[tap], tap):
             corner_dot = dcn.dot_last_axis(dcn.gather_rows(table, rows).astype(jnp.float32), out_grad)
             dots.append(jnp.where(inside, corner_dot, 0.0))
         return carry, jnp.stack(dots)
 
     def scatter_tap(table_grad, tap):
-        for row_step, col_step in dcn.CORNERS:
-            rows, inside, weight = dcn.corner_term(sample_y[tap], sample_x[tap], tap, row_step, col_step)
+        for rows, inside, weight in dcn.tap_corners(sample_y[tap], sample_x[tap], tap):
             updates = jnp.where(inside, weight * mask[tap], 0.0)[..., None] * out_grad
             table_grad = dcn.scatter_add_rows(table_grad, rows, updates)
         return table_grad, None
@@ -189,8 +186,7 @@ def _sample_args(inputs, offsets, mask, kernel):
 def _sample_unrolled36(table, sample_y, sample_x, mask):
     out = 0.0
     for tap in range(dcn.NUM_TAPS):
-        for row_step, col_step in dcn.CORNERS:
-            rows, inside, weight = dcn.corner_term(sample_y[tap], sample_x[tap], tap, row_step, col_step)
+        for rows, inside, weight in dcn.tap_corners(sample_y[tap], sample_x[tap], tap):
             corner_weight = jnp.where(inside, weight * mask[tap], 0.0)
             out = out + dcn.gather_rows(table, rows) * corner_weight[..., None]
     return out

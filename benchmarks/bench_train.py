@@ -20,6 +20,18 @@ official timing's loss: CE on the three stages). Usage::
     python benchmarks/bench_train.py                    # 3-128-160, 5-512-640 with / without remat
     python benchmarks/bench_train.py --only 5-256-320 --repeats 2 --loss ce
     python benchmarks/bench_train.py --only 5-512-640 --remat --dtype bfloat16
+    python benchmarks/bench_train.py --only 3-128-160 --loss ce \
+        --versus model.remat_feature_heads=false model.remat_view_costs=false
+
+``--versus OVERRIDE ...`` is an A/B in one process: variant A is the step the other flags
+describe, variant B the same with ``section.field=value`` overrides (``train.py --set``
+syntax, ``model``, ``optim`` and ``loss`` sections). Both steps are compiled in that process
+and timed in alternating pairs (A B, then B A, ...), so that the machine's drift, up to 25 %
+within minutes on a shared CPU, falls on both alike; a 2-5 % difference is only visible this
+way. It prints one ``{"bench": "train_step_ab", ...}`` line: per variant the median step and
+the compile time (compiled in turn, no persistent cache), the loss of the first step, and
+``b_over_a``, the median of the per-pair step-time ratios. (No per-variant memory: both states
+are resident at once.)
 """
 
 from __future__ import annotations
@@ -75,6 +87,45 @@ def add_device_axis(value):
     return np.asarray(value)[None]
 
 
+def bench_config(remat: bool, dtype: str, loss: str, ops: str, overrides=()):
+    """The :class:`~ctmvs_jax.config.Config` of one measured step: the flags' model and loss
+    settings, the default optimiser, then ``overrides`` (``section.field=value``)."""
+    from ctmvs_jax.config import Config, CTMVSNetConfig, LossConfig
+    from ctmvs_jax.overrides import apply_overrides
+
+    config = Config(model=CTMVSNetConfig(remat_cost_regularizer=remat, dtype=dtype, ops=ops),
+                    loss=LossConfig(fm_weight=0.0 if loss == "ce" else LossConfig().fm_weight))
+    return apply_overrides(config, overrides)
+
+
+def build_step(config, batch):
+    """``(train_step, state)`` for ``config`` (model, optim and loss sections), initialised and
+    frozen as ``train.py`` does, on the first sample of ``batch``."""
+    import jax
+
+    from ctmvs_jax import train as T
+    from ctmvs_jax.model import CTMVSNet
+    from ctmvs_jax.weights import init_variables
+
+    host = jax.tree.map(lambda x: x[0], batch)
+    inputs = (host["images"], host["proj_matrices"], host["depth_values"])
+    model = CTMVSNet(config.model)
+    variables = init_variables(model, *inputs, keep_compiled=False)  # as train.py
+    frozen = T.unused_parameters(model, variables, *inputs)
+    steps = T.build_step_functions(config.model, config.optim, config.loss, 1000, frozen)
+    return steps.train_step, T.replicate(T.create_train_state(variables, steps.tx))
+
+
+def timed_step(train_step, state, batch):
+    """One step to completion: ``(new_state, metrics, seconds)``."""
+    import jax
+
+    start = time.perf_counter()
+    state, metrics, _ = train_step(state, batch)
+    jax.block_until_ready(metrics)
+    return state, metrics, time.perf_counter() - start
+
+
 def run_one(name: str, repeats: int, remat: bool, dtype: str, loss: str, cache: str,
             ops: str = "auto") -> dict:
     from ctmvs_jax.compilation import set_cpu_xla_flags
@@ -86,27 +137,11 @@ def run_one(name: str, repeats: int, remat: bool, dtype: str, loss: str, cache: 
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    from ctmvs_jax import train as T
-    from ctmvs_jax.config import CTMVSNetConfig, LossConfig, OptimConfig
-    from ctmvs_jax.model import CTMVSNet
-    from ctmvs_jax.weights import init_variables
 
     views, height, width = CONFIGS[name]
-    config = CTMVSNetConfig(remat_cost_regularizer=remat, dtype=dtype, ops=ops)
-    loss_config = LossConfig(fm_weight=0.0 if loss == "ce" else LossConfig().fm_weight)
     batch = synthetic_batch(views, height, width)
-    host = jax.tree.map(lambda x: x[0], batch)
-    inputs = (host["images"], host["proj_matrices"], host["depth_values"])
-    model = CTMVSNet(config)
-    variables = init_variables(model, *inputs, keep_compiled=False)  # as train.py
-    frozen = T.unused_parameters(model, variables, *inputs)
-    steps = T.build_step_functions(config, OptimConfig(), loss_config, 1000, frozen)
-    state = T.replicate(T.create_train_state(variables, steps.tx))
-    del variables
-    start = time.perf_counter()
-    state, metrics, _ = steps.train_step(state, batch)
-    jax.block_until_ready(metrics)
-    compile_s = time.perf_counter() - start
+    train_step, state = build_step(bench_config(remat, dtype, loss, ops), batch)
+    state, metrics, compile_s = timed_step(train_step, state, batch)
     device = jax.devices()[0]
     lifetime_peak_gb = peak_memory_gb(device)
     # CPU: measure the training steps' own peak RSS (everything resident -- runtime, compiled
@@ -114,10 +149,8 @@ def run_one(name: str, repeats: int, remat: bool, dtype: str, loss: str, cache: 
     reset = device.platform == "cpu" and reset_peak_rss()
     runs = []
     for _ in range(repeats):
-        start = time.perf_counter()
-        state, metrics, _ = steps.train_step(state, batch)
-        jax.block_until_ready(metrics)
-        runs.append(time.perf_counter() - start)
+        state, metrics, seconds = timed_step(train_step, state, batch)
+        runs.append(seconds)
     median = float(np.median(runs))
     return {"bench": "train_step", "config": name, "views": views, "height": height,
             "width": width, "remat": remat, "dtype": dtype, "loss": loss, "ops": ops,
@@ -127,6 +160,46 @@ def run_one(name: str, repeats: int, remat: bool, dtype: str, loss: str, cache: 
             "peak_memory_gb": peak_memory_gb(device), "process_peak_rss_gb": lifetime_peak_gb,
             "memory_kind": ("peak_bytes_in_use" if device.platform != "cpu" else
                             "peak_rss_during_steps" if reset else "process_peak_rss"),
+            "device": device.platform, "device_kind": device.device_kind, "jax": jax.__version__}
+
+
+def run_ab(name: str, repeats: int, remat: bool, dtype: str, loss: str, ops: str,
+           overrides) -> dict:
+    """``--versus``: variants A (the flags) and B (plus ``overrides``) compiled and timed in
+    alternating pairs in this process (see the module docstring)."""
+    from ctmvs_jax.compilation import set_cpu_xla_flags
+
+    set_cpu_xla_flags()
+    import jax
+    import numpy as np
+
+    # Both configs first: a bad override fails before anything compiles.
+    configs = {key: (extra, bench_config(remat, dtype, loss, ops, extra))
+               for key, extra in (("a", ()), ("b", tuple(overrides)))}
+    views, height, width = CONFIGS[name]
+    batch = synthetic_batch(views, height, width)
+    variants = {}
+    for key, (extra, config) in configs.items():
+        train_step, state = build_step(config, batch)
+        state, metrics, compile_s = timed_step(train_step, state, batch)
+        variants[key] = {"step": train_step, "state": state, "runs_s": [],
+                         "result": {"overrides": list(extra), "compile_s": compile_s,
+                                    "first_loss": float(metrics["loss/total"][0]),
+                                    "finite": bool(metrics["finite"][0])}}
+    for pair in range(repeats):
+        for key in ("ab" if pair % 2 == 0 else "ba"):
+            variant = variants[key]
+            variant["state"], _, seconds = timed_step(variant["step"], variant["state"], batch)
+            variant["runs_s"].append(seconds)
+    result = {"bench": "train_step_ab", "config": name, "views": views, "height": height,
+              "width": width, "remat": remat, "dtype": dtype, "loss": loss, "ops": ops,
+              "pairs": repeats}
+    for key, variant in variants.items():
+        result[key] = {**variant["result"], "median_s": float(np.median(variant["runs_s"])),
+                       "runs_s": variant["runs_s"]}
+    ratios = np.asarray(variants["b"]["runs_s"]) / np.asarray(variants["a"]["runs_s"])
+    device = jax.devices()[0]
+    return {**result, "b_over_a": float(np.median(ratios)), "pair_ratios": ratios.tolist(),
             "device": device.platform, "device_kind": device.device_kind, "jax": jax.__version__}
 
 
@@ -141,12 +214,20 @@ def main():
                         help="full: CE + FM (the paper); ce: CE only (the official timing)")
     parser.add_argument("--ops", default="auto",
                         help="CTMVSNetConfig.ops spec, e.g. 'cpu_tuned,warp=xla' (op forms A/B)")
+    parser.add_argument("--versus", nargs="+", metavar="OVERRIDE",
+                        help="A/B in one process against these section.field=value overrides "
+                             "(--repeats alternating pairs; see above)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--cache", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
         print(json.dumps(run_one(args.only[0], args.repeats, args.remat, args.dtype, args.loss,
                                  args.cache, args.ops)), flush=True)
+        return
+    if args.versus:
+        for name in args.only or [DEFAULT_RUNS[0][0]]:
+            print(json.dumps(run_ab(name, args.repeats, args.remat, args.dtype, args.loss,
+                                    args.ops, args.versus)), flush=True)
         return
     runs = [(name, args.remat) for name in args.only] if args.only else DEFAULT_RUNS
     for name, remat in runs:

@@ -46,20 +46,20 @@ How the fast version works (and why), see ``benchmarks/bench_dcn.py`` for the nu
 Building blocks (public, shared with ``benchmarks/bench_dcn.py``'s variants):
 :func:`tap_sample_coordinates` (absolute tap coordinates), :func:`corner_dot_grads` (the
 coordinate and mask gradients of the backward passes), :func:`tap_major` (``[B, H, W, 9]``
--> ``[9, B, H, W]``), :func:`corner_term` (one bilinear corner of one tap as table rows and
+-> ``[9, B, H, W]``), :func:`tap_corners` (the 4 bilinear corners of one tap as table rows and
 weights), :func:`gather_rows` / :func:`scatter_add_rows` (row gather / in-place scatter-add of a
-2-D table), :func:`dot_last_axis`.
+2-D table), :func:`dot_last_axis`, :func:`times_weight`, :func:`where_inside`.
 """
 
 from __future__ import annotations
 
 import functools
-import operator
 from typing import Any
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from ctmvs_jax.conv_ops import add_dependency
@@ -152,31 +152,53 @@ def deform_conv2d_reference(
 # ----------------------------------------------------------------------------- fast version
 
 
-def corner_term(y, x, tap_slot, row_step, col_step, table_taps=NUM_TAPS):
-    """One bilinear corner of one tap, as rows of the projected table.
+def _axis_corners(coord, size):
+    """The two bilinear corners of ``coord`` along one image axis of ``size`` pixels.
+
+    Returns ``((index, inside, weight) for step 0, for step 1)``, each ``[B, H, W]``: the int32
+    pixel index (clamped into the axis), whether the corner lies on the axis, and its float32
+    linear weight. Written with ``lax`` ops (no ``jnp`` wrappers): this runs for every tap of
+    every deformable layer, and the wrappers' tracing was seconds of the train step's compile.
+    """
+    low = lax.floor(coord)
+    frac = lax.sub(coord, low)
+    last = np.float32(size - 1)
+    corners = []
+    for step, weight in ((0, lax.sub(np.float32(1), frac)), (1, frac)):
+        corner = low if step == 0 else lax.add(low, np.float32(1))
+        index = lax.convert_element_type(lax.clamp(np.float32(0), corner, last), jnp.int32)
+        inside = lax.bitwise_and(lax.ge(corner, np.float32(0)), lax.le(corner, last))
+        corners.append((index, inside, weight))
+    return corners
+
+
+def tap_corners(y, x, tap_slot, table_taps=NUM_TAPS):
+    """The 4 bilinear corners of one tap (:data:`CORNERS` order), as rows of the projected table.
 
     Args:
       y, x: ``[B, H, W]`` float32 sampling coordinates of the tap.
-      tap_slot: the tap's slot in the table's rows: the tap ``k`` for a table of all 9 taps
-        (``table_taps=9``), its kernel column for a table of one kernel row (``table_taps=3``).
-      row_step, col_step: the corner (0 or 1 each), Python ints.
+      tap_slot: the tap's slot in the table's rows (int, or an int32 scalar array): the tap
+        ``k`` for a table of all 9 taps (``table_taps=9``), its kernel column for a table of
+        one kernel row (``table_taps=3``).
 
     Returns:
-      ``(rows, inside, weight)``, each ``[B, H, W]``: the int32 table row
+      4 ``(rows, inside, weight)``, each ``[B, H, W]``: the int32 table row
       ``pixel * table_taps + tap_slot`` of the corner (clamped into the image), whether the
-      corner lies in the image, and its float32 bilinear weight (ignoring ``inside``).
+      corner lies in the image, and its float32 bilinear weight (ignoring ``inside``). The
+      floors, fractions and clamped indices are formed once per axis and shared by the corners.
     """
     batch, height, width = y.shape
-    y_low, x_low = jnp.floor(y), jnp.floor(x)
-    frac_y, frac_x = y - y_low, x - x_low
-    corner_y, corner_x = y_low + row_step, x_low + col_step
-    pixel_row = jnp.clip(corner_y, 0, height - 1).astype(jnp.int32)
-    pixel_col = jnp.clip(corner_x, 0, width - 1).astype(jnp.int32)
-    pixel_base = (jnp.arange(batch, dtype=jnp.int32) * (height * width))[:, None, None]
-    rows = (pixel_base + pixel_row * width + pixel_col) * table_taps + tap_slot
-    inside = (corner_y >= 0) & (corner_y <= height - 1) & (corner_x >= 0) & (corner_x <= width - 1)
-    weight = (frac_y if row_step else 1.0 - frac_y) * (frac_x if col_step else 1.0 - frac_x)
-    return rows, inside, weight
+    pixel_base = lax.broadcast_in_dim(
+        lax.mul(lax.iota(jnp.int32, batch), np.int32(height * width * table_taps)), y.shape, (0,))
+    row_parts = [(lax.add(lax.add(pixel_base, lax.mul(index, np.int32(width * table_taps))),
+                          jnp.asarray(tap_slot, jnp.int32)), inside, weight)
+                 for index, inside, weight in _axis_corners(y, height)]
+    col_parts = [(lax.mul(index, np.int32(table_taps)), inside, weight)
+                 for index, inside, weight in _axis_corners(x, width)]
+    return [(lax.add(row_parts[row_step][0], col_parts[col_step][0]),
+             lax.bitwise_and(row_parts[row_step][1], col_parts[col_step][1]),
+             lax.mul(row_parts[row_step][2], col_parts[col_step][2]))
+            for row_step, col_step in CORNERS]
 
 
 def gather_rows(table, rows):
@@ -207,8 +229,19 @@ def dot_last_axis(a, b):
     The columns come from one ``split`` each (not ``C`` index ops): the same HLO in a third
     of the traced equations (this sum is most of the train step's jaxpr)."""
     b_columns = split_last_axis(b) if hasattr(b, "shape") else b
-    terms = [a_col * b_col for a_col, b_col in zip(split_last_axis(a), b_columns)]
-    return functools.reduce(operator.add, terms)[..., 0]
+    terms = [lax.mul(a_col, b_col) for a_col, b_col in zip(split_last_axis(a), b_columns)]
+    return lax.squeeze(functools.reduce(lax.add, terms), (a.ndim - 1,))
+
+
+def times_weight(values, weight):
+    """``values [B, H, W, C] * weight[..., None]`` (``weight`` ``[B, H, W]``), in ``lax``."""
+    return lax.mul(values, lax.broadcast_in_dim(weight, values.shape, (0, 1, 2)))
+
+
+def where_inside(inside, values):
+    """``values`` where ``inside``, else 0 (``jnp.where`` without its wrapper, see
+    :func:`_axis_corners`)."""
+    return lax.select(inside, values, lax.full_like(values, 0))
 
 
 def _row_table(inputs_flat, row_kernel):
@@ -224,15 +257,18 @@ def _kernel_rows_major(per_tap):
     return per_tap.reshape(KERNEL_SIZE, KERNEL_SIZE, *per_tap.shape[1:])
 
 
-def _row_corners(row_y, row_x):
-    """``(kernel_col, rows, inside, weight)`` for the 12 (tap, corner) terms of a kernel row.
+def _row_corners(row_y, row_x, row_mask=None):
+    """``(rows, inside, weight)`` for the 12 (tap, corner) terms of a kernel row.
 
-    ``row_y, row_x``: ``[3, B, H, W]``, the row's 3 taps; ``rows`` index the row's table."""
+    ``row_y, row_x``: ``[3, B, H, W]``, the row's 3 taps; ``rows`` index the row's table. With
+    ``row_mask`` (``[3, B, H, W]``) the weights are the masked corner weights, 0 outside."""
     for kernel_col in range(KERNEL_SIZE):
-        for row_step, col_step in CORNERS:
-            rows, inside, weight = corner_term(row_y[kernel_col], row_x[kernel_col], kernel_col,
-                                                row_step, col_step, table_taps=KERNEL_SIZE)
-            yield kernel_col, rows, inside, weight
+        tap_mask = None if row_mask is None else row_mask[kernel_col]
+        for rows, inside, weight in tap_corners(row_y[kernel_col], row_x[kernel_col], kernel_col,
+                                                table_taps=KERNEL_SIZE):
+            if tap_mask is not None:
+                weight = where_inside(inside, lax.mul(weight, tap_mask))
+            yield rows, inside, weight
 
 
 @jax.custom_vjp
@@ -257,9 +293,8 @@ def _deform_rows(inputs_flat, kernel_rows, sample_y, sample_x, mask):
     def add_kernel_row(out, row):
         row_kernel, row_y, row_x, row_mask = row
         table = _row_table(inputs_flat, row_kernel)
-        for kernel_col, rows, inside, weight in _row_corners(row_y, row_x):
-            corner_weight = jnp.where(inside, weight * row_mask[kernel_col], 0.0)
-            out = out + gather_rows(table, rows).astype(_F32) * corner_weight[..., None]
+        for rows, _, corner_weight in _row_corners(row_y, row_x, row_mask):
+            out = lax.add(out, times_weight(gather_rows(table, rows).astype(_F32), corner_weight))
         return out, None
 
     out = jnp.zeros((batch, height, width, out_channels), _F32)
@@ -313,10 +348,9 @@ def _deform_rows_bwd(residuals, out_grad):
         kernel_row, row_kernel, row_y, row_x, _ = row
         grad_columns = split_last_axis(out_grad)  # once for the row's 12 corners
         table = _row_table(inputs_flat, row_kernel)
-        corners = _row_corners(row_y, row_x)
-        dots = [jnp.where(inside, dot_last_axis(gather_rows(table, rows).astype(_F32),
-                                                grad_columns), 0.0)
-                for _, rows, inside, _ in corners]
+        dots = [where_inside(inside, dot_last_axis(gather_rows(table, rows).astype(_F32),
+                                                   grad_columns))
+                for rows, inside, _ in _row_corners(row_y, row_x)]
         dots = jnp.stack(dots).reshape(KERNEL_SIZE, len(CORNERS), *out_grad.shape[:-1])
         return lax.dynamic_update_index_in_dim(all_dots, dots, kernel_row, 0), None
 
@@ -324,9 +358,8 @@ def _deform_rows_bwd(residuals, out_grad):
         row_kernel, row_y, row_x, row_mask = row
         table_shape = (inputs_flat.shape[0] * KERNEL_SIZE, out_grad.shape[-1])
         table_grad = jnp.zeros(table_shape, _F32)
-        for kernel_col, rows, inside, weight in _row_corners(row_y, row_x):
-            updates = jnp.where(inside, weight * row_mask[kernel_col], 0.0)[..., None] * out_grad
-            table_grad = scatter_add_rows(table_grad, rows, updates)
+        for rows, _, corner_weight in _row_corners(row_y, row_x, row_mask):
+            table_grad = scatter_add_rows(table_grad, rows, times_weight(out_grad, corner_weight))
         table_grad = table_grad.reshape(inputs_flat.shape[0], -1).astype(inputs_flat.dtype)
         inputs_grad = inputs_grad + jnp.dot(table_grad, row_kernel.T).astype(_F32)
         return inputs_grad, jnp.dot(inputs_flat.T, table_grad)
@@ -367,10 +400,8 @@ def _deform_gathers(inputs, kernel, sample_y, sample_x, mask):
                     taps_kernel.reshape(in_channels, NUM_TAPS * out_channels)).reshape(-1, out_channels)
     out = 0.0
     for tap in range(NUM_TAPS):
-        for row_step, col_step in CORNERS:
-            rows, inside, weight = corner_term(sample_y[tap], sample_x[tap], tap, row_step,
-                                               col_step)
-            corner_weight = jnp.where(inside, weight * mask[tap], 0.0)
+        for rows, inside, weight in tap_corners(sample_y[tap], sample_x[tap], tap):
+            corner_weight = where_inside(inside, weight * mask[tap])
             out = out + gather_rows(table, rows).astype(_F32) * corner_weight[..., None]
     return out
 

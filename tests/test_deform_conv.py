@@ -208,14 +208,15 @@ def _equation_count(jaxpr) -> int:
 
 def test_the_traced_backward_stays_small():
     """Compile time guard: the loops index each kernel row's taps statically (a traced tap index
-    added ~50 bounds-arithmetic equations per corner) and the corner sums take their columns
-    with one split. With 32 output channels the value-and-gradient jaxpr had 5,594 equations
-    before, 2,693 after (jax 0.10); the bound leaves room for other jax versions."""
+    added ~50 bounds-arithmetic equations per corner), the corner sums take their columns with
+    one split, and a tap's 4 corners share its floors, fractions and clamped indices. With 32
+    output channels the value-and-gradient jaxpr had 5,594 equations, then 2,693, now 1,676
+    (forward 674, now 329; jax 0.10); the bounds leave room for other jax versions."""
     in_channels, out_channels = 32, 32
     args = (jnp.ones((1, 8, 8, in_channels)), jnp.zeros((1, 8, 8, OFFSET_CHANNELS)),
             jnp.ones((1, 8, 8, NUM_TAPS)), jnp.ones((3, 3, in_channels, out_channels)))
     loss = lambda *a: jnp.sum(deform_conv2d(*a))  # noqa: E731
     forward = _equation_count(jax.make_jaxpr(loss)(*args).jaxpr)
     backward = _equation_count(jax.make_jaxpr(jax.grad(loss, argnums=(0, 1, 2, 3)))(*args).jaxpr)
-    assert forward < 900, forward
-    assert backward < 3600, backward
+    assert forward < 450, forward
+    assert backward < 2200, backward

@@ -246,6 +246,14 @@ def test_one_step_updates_all_but_the_dead_branches(setup, one_device_step):
     unchanged = {path for path in before if np.array_equal(after[path], before[path])}
     assert unchanged == DEAD_BRANCHES
     np.testing.assert_allclose(metrics["lr"][0], 1e-3 / 3, rtol=1e-6)
+    # grad_norm is the gradients' L2 norm: after one step Adam's first moment is
+    # (1 - b1) * (g + wd * p), so g comes back from it up to float rounding.
+    optim = make_config(Path(".")).optim
+    grads = [mu / (1 - optim.adam_b1) - optim.weight_decay * np.asarray(before[path])
+             for path, mu in _adam_first_moments(new_state.opt_state).items()]
+    np.testing.assert_allclose(metrics["grad_norm"][0],
+                               np.sqrt(sum(np.sum(np.square(g, dtype=np.float64)) for g in grads)),
+                               rtol=1e-4)
 
 
 def test_the_loop_waits_for_the_oldest_step_past_its_in_flight_limit():
