@@ -29,7 +29,8 @@ syntax, ``model``, ``optim`` and ``loss`` sections). Both steps are compiled in 
 and timed in alternating pairs (A B, then B A, ...), so that the machine's drift, up to 25 %
 within minutes on a shared CPU, falls on both alike; a 2-5 % difference is only visible this
 way. It prints one ``{"bench": "train_step_ab", ...}`` line: per variant the median step and
-the compile time (compiled in turn, no persistent cache), the loss of the first step, and
+the compile time (compiled in turn, no persistent cache; identical settings share one
+compiled step, which is how the tool's noise floor is measured), the loss of the first step, and
 ``b_over_a``, the median of the per-pair step-time ratios. (No per-variant memory: both states
 are resident at once.)
 """
