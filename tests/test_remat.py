@@ -37,7 +37,7 @@ def _assert_same(a_tree, b_tree, rtol=1e-5):
 def test_feature_heads_remat_matches_plain():
     images = jax.random.uniform(jax.random.PRNGKey(0), (3, 32, 40, 3))  # 3 views, one group each
     # base_channels 2 (heads 8 wide, not 32): the remat wrapper is the same, and the deformable
-    # backward, whose corner sums unroll one term per channel, compiles in a fraction of the time.
+    # backward's corner sums unroll one term per channel (this test alone: 97 -> 79 s, AVX2).
     plain = FeatureNet(base_channels=2, remat_heads=False)
     remat = FeatureNet(base_channels=2, remat_heads=True)
     variables = plain.init(jax.random.PRNGKey(1), images, True, 3)
