@@ -2,12 +2,21 @@
 repo-relative paths."""
 
 import atexit
+import contextlib
 import os
 import shutil
 import tempfile
 from pathlib import Path
 
 os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
+# XLA's backend (LLVM) optimisation off for the whole session and every subprocess it starts:
+# compiling is most of the suite's time, and this takes 33-37 % off each compile of a train step
+# (measured 2026-12-23, AMD EPYC AVX2: 56.9 -> 38.2 s for the small model's CPU-tuned step,
+# 83.9 -> 52.6 s for its plain-XLA one; the suite 1,548 -> 962 s). The HLO, and so what each test
+# asserts about the program, is the same; float rounding may differ in the last bits (no fused
+# multiply-adds), which only the tests that use ``full_xla_optimization`` are sensitive to.
+# ``JAX_DISABLE_MOST_OPTIMIZATIONS=0`` runs the suite fully optimised.
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 # One persistent compilation cache for the whole test session, in a fresh temporary folder:
 # pytest's first process creates it (and removes it at exit), its xdist workers and every
@@ -24,11 +33,30 @@ os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ[SESSION_CACHE_ENV]
 os.environ["CTMVS_JAX_CACHE_DIR"] = os.environ[SESSION_CACHE_ENV]
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_default_matmul_precision", "highest")
 jax.config.update("jax_compilation_cache_dir", os.environ[SESSION_CACHE_ENV])  # if imported before
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+@contextlib.contextmanager
+def full_xla_optimization():
+    """XLA fully optimised inside the block (in-process and in subprocesses started there), as
+    users run it: for tests whose assertions sit near float32 rounding of rendered scenes (a
+    cylinder's grazing intersections; SfM registering a marginal view). Compiled programs are
+    dropped on entry and exit, so nothing compiled in the other mode is reused."""
+    previous = jax.config.values["jax_disable_most_optimizations"]
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("JAX_DISABLE_MOST_OPTIMIZATIONS", "0")
+        jax.clear_caches()
+        jax.config.update("jax_disable_most_optimizations", False)
+        try:
+            yield
+        finally:
+            jax.config.update("jax_disable_most_optimizations", previous)
+            jax.clear_caches()
 SHARED_DIR = REPO_ROOT.parent / "shared"
 
 
@@ -72,7 +100,6 @@ def require_file(path, what: str, variable: str) -> Path:
     """``path`` if it is a file; else skip the test (an optional fixture, e.g. from the official
     code), or fail it when ``CI`` is set (where the fixture must exist). The message names the
     file and the environment ``variable`` that points elsewhere."""
-    import pytest
 
     path = Path(path)
     if not path.is_file():
@@ -147,3 +174,27 @@ def sideways_rig(batch, views, height, width):
             m[:, v, 1, 3, 3] = 1
         proj[f"stage{stage}"] = m
     return proj
+
+
+def random_like(tree, seed: int, scale: float = 0.3):
+    """``tree``'s shapes and dtypes (arrays or ``jax.ShapeDtypeStruct``) filled with seeded
+    normal noise of standard deviation ``scale``."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    return jax.tree.map(lambda a: jnp.asarray(scale * rng.normal(size=a.shape), a.dtype), tree)
+
+
+def assert_trees_close(got, want, what: str, atol=None, rtol: float = 2e-4):
+    """Leaf by leaf ``|got - want| <= atol + rtol |want|``; ``atol`` defaults to 2e-5 of the
+    leaf's largest ``|want|`` (float32 noise of two orders of summation). Names the leaf."""
+    import jax
+    import numpy as np
+
+    for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(got), jax.tree.leaves(want)):
+        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+        scale = max(np.abs(y).max(), 1e-6)
+        np.testing.assert_allclose(x, y, rtol=rtol, atol=2e-5 * scale if atol is None else atol,
+                                   err_msg=f"{what} {jax.tree_util.keystr(path)}")

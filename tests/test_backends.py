@@ -1,6 +1,6 @@
 """Op forms (``CTMVSNetConfig.ops``): the spec, and the CPU-tuned forms against the plain XLA ops
 on CPU for every layer that has two: values, input and parameter gradients, BatchNorm
-statistics; then one whole train step of a small model.
+statistics. One whole train step of a small model in both forms: ``test_train_step_variants.py``.
 """
 
 import dataclasses
@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import small_model_config, tiny_train_batch
+from conftest import assert_trees_close, random_like
 from ctmvs_jax.config import CTMVSNetConfig
 from ctmvs_jax.deform_conv import DeformConv2d
 from ctmvs_jax.layers import Conv, ConvBnReLU, DeconvBnReLU
@@ -35,11 +35,6 @@ def test_resolve_ops_spec():
     assert CTMVSNetConfig(ops="xla,transpose=cpu_tuned").ops == "xla,transpose=cpu_tuned"
 
 
-def _random_like(tree, seed, scale=0.3):
-    rng = np.random.default_rng(seed)
-    return jax.tree.map(lambda a: jnp.asarray(scale * rng.normal(size=a.shape), a.dtype), tree)
-
-
 def _run(module, variables, x, cotangent, train):
     """``(out, batch_stats, input grad, param grads)`` of ``sum(out * cotangent)``."""
 
@@ -52,14 +47,6 @@ def _run(module, variables, x, cotangent, train):
     (_, (out, stats)), (p_grad, x_grad) = jax.jit(
         jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))(variables["params"], x)
     return out, stats, x_grad, p_grad
-
-
-def _assert_close(a, b, what, atol=None):
-    for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree.leaves(b)):
-        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-        scale = max(np.abs(y).max(), 1e-6)
-        np.testing.assert_allclose(x, y, rtol=2e-4, atol=2e-5 * scale if atol is None else atol,
-                                   err_msg=f"{what} {jax.tree_util.keystr(path)}")
 
 
 LAYERS = {
@@ -88,7 +75,7 @@ def test_layer_forms_agree(name):
     x = jnp.asarray(np.random.default_rng(1).normal(size=shape), jnp.float32)
     args = (x, train) if train is not None else (x,)
     variables = make(CPU_TUNED).init(jax.random.PRNGKey(0), *args)
-    variables = {**variables, "params": _random_like(variables["params"], 2)}
+    variables = {**variables, "params": random_like(variables["params"], 2)}
     cotangent = None
     results = {}
     for forms in (CPU_TUNED, TUNED_UNSCHEDULED, PLAIN_XLA):
@@ -104,7 +91,7 @@ def test_layer_forms_agree(name):
     for forms in (CPU_TUNED, TUNED_UNSCHEDULED):
         for what, got, want in zip(("output", "batch_stats", "input grad", "param grads"),
                                    results[forms], reference):
-            _assert_close(got, want, f"{name} {forms}: {what}")
+            assert_trees_close(got, want, f"{name} {forms}: {what}")
 
 
 def test_deform_conv_forms_agree():
@@ -112,53 +99,15 @@ def test_deform_conv_forms_agree():
     (corners outside the image included)."""
     x = jnp.asarray(np.random.default_rng(4).normal(size=(2, 8, 8, 8)), jnp.float32)
     variables = DeformConv2d(4, ops=CPU_TUNED).init(jax.random.PRNGKey(0), x)
-    params = _random_like(variables["params"], 5)
-    params["conv_offset_mask"] = _random_like(params["conv_offset_mask"], 6, scale=1.0)
+    params = random_like(variables["params"], 5)
+    params["conv_offset_mask"] = random_like(params["conv_offset_mask"], 6, scale=1.0)
     variables = {"params": params}
     cotangent = jnp.asarray(np.random.default_rng(7).normal(size=(2, 8, 8, 4)), jnp.float32)
     tuned = _run(DeformConv2d(4, ops=CPU_TUNED), variables, x, cotangent, None)
     plain = _run(DeformConv2d(4, ops=PLAIN_XLA), variables, x, cotangent, None)
     assert float(jnp.abs(plain[0]).max()) > 0
     for what, got, want in zip(("output", "batch_stats", "input grad", "param grads"), tuned, plain):
-        _assert_close(got, want, f"dcn: {what}")
-
-
-def test_train_step_forms_agree():
-    """One whole train step (forward, loss, gradients, BatchNorm statistics, optimiser update)
-    of a small model with every family CPU-tuned vs every family plain XLA."""
-    from ctmvs_jax import train as T
-    from ctmvs_jax.config import LossConfig, OptimConfig
-    from ctmvs_jax.model import CTMVSNet
-
-    config = dataclasses.replace(small_model_config(), ndepths=(8, 8, 8))
-    batch = tiny_train_batch(height=32, width=32, views=2)
-    optim_config, loss_config = OptimConfig(lr=1e-3, warmup_iters=0), LossConfig(fm_weight=0.0)
-    tx = T.make_optimizer(optim_config, steps_per_epoch=10)
-    schedule = T.learning_rate_schedule(optim_config, 10)
-    model = CTMVSNet(dataclasses.replace(config, ops="cpu_tuned"))
-    shapes = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), *T.model_inputs(batch)))
-    variables = {"params": _random_like(shapes["params"], 8, scale=0.1),
-                 "batch_stats": jax.tree_util.tree_map_with_path(
-                     lambda path, s: jnp.full(s.shape, float(path[-1].key == "var")),
-                     shapes["batch_stats"])}
-    results = {}
-    for ops in ("cpu_tuned", "xla"):
-        model = CTMVSNet(dataclasses.replace(config, ops=ops))
-        state = T.create_train_state(variables, tx)
-        step = jax.jit(lambda s, b: T.train_step(s, b, model=model, tx=tx,
-                                                 weights=T.loss_weights(loss_config),
-                                                 schedule=schedule, axis_name=None))
-        new_state, metrics, depth = step(state, batch)
-        results[ops] = (new_state.params, new_state.batch_stats, metrics["loss/total"],
-                        metrics["grad_norm"], depth)
-    assert float(results["xla"][3]) > 0 and np.isfinite(float(results["xla"][2]))
-    for what, got, want in zip(("params", "batch_stats", "loss", "grad_norm", "depth"),
-                               results["cpu_tuned"], results["xla"]):
-        # Adam's first step is lr * g / (|g| + eps): where |g| is near eps, rounding-level
-        # differences of g change the step (measured: 1 of 1024 entries of one kernel moved
-        # 3.5e-5 = 3.5 % of lr), so parameters agree to 10 % of the learning rate.
-        _assert_close(got, want, f"train step: {what}",
-                      atol=0.1 * optim_config.lr if what == "params" else None)
+        assert_trees_close(got, want, f"dcn: {what}")
 
 
 def test_warp_forms_agree():
@@ -198,5 +147,5 @@ def test_warp_forms_agree():
     (_, by_plane_out), by_plane_grads = run(True)
     (_, volume_out), volume_grads = run(False)
     assert float(jnp.abs(volume_grads[1]).max()) > 0  # some hypotheses land inside the image
-    _assert_close(by_plane_out, volume_out, "warp: values")
-    _assert_close(by_plane_grads, volume_grads, "warp: feature gradients")
+    assert_trees_close(by_plane_out, volume_out, "warp: values")
+    assert_trees_close(by_plane_grads, volume_grads, "warp: feature gradients")

@@ -39,7 +39,7 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from conftest import REPO_ROOT
+from conftest import REPO_ROOT, full_xla_optimization
 from ctmvs_jax import demo, fusion
 from ctmvs_jax.data import cameras as cam
 from ctmvs_jax.data import colmap, io, synthetic
@@ -73,8 +73,11 @@ def scene():
     # filter (the generators' default since 2026-12-20) COLMAP's SIFT finds fewer sharp corners
     # on this one-light scene and placed one camera 12 mm off (the bound is 6.2 mm); measured,
     # not tuned further. The converter under test does not depend on how the photos were made.
-    return synthetic.generate_scene(SEED, height=H, width=W, num_views=V, num_lights=1,
-                                    supersample=1)
+    # Rendered fully optimised, as users render: without XLA's optimisations a few pixels round
+    # differently and COLMAP registered 4 of the 5 real views in the too-few-registered test.
+    with full_xla_optimization():
+        return synthetic.generate_scene(SEED, height=H, width=W, num_views=V, num_lights=1,
+                                        supersample=1)
 
 
 @pytest.fixture(scope="module")

@@ -20,6 +20,7 @@ import pytest
 
 from ctmvs_jax import CTMVSNet, CTMVSNetConfig
 from ctmvs_jax.convert import flax_to_torch
+from ctmvs_jax.weights import init_variables
 
 TRANSPOSED = re.compile(r"(dfga\.upsample\d|cost_regularization\.\d+\.conv(7|9|11))\.conv\.weight$")
 
@@ -31,7 +32,9 @@ def state_dict():
     proj = {s: jnp.tile(jnp.eye(4)[None, None, None], (1, 3, 2, 1, 1))
             for s in ("stage1", "stage2", "stage3")}
     depth_values = jnp.linspace(425.0, 935.0, 192)[None]
-    variables = jax.jit(model.init)(jax.random.PRNGKey(3), images, proj, depth_values)
+    # The route training takes (weights.init_variables: the initialisers alone, rbg key), not
+    # jit(model.init), which also traces the forward and compiles threefry for ~370 leaves.
+    variables = init_variables(model, images, proj, depth_values, seed=3, keep_compiled=False)
     return flax_to_torch(jax.device_get(variables))
 
 

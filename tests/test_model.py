@@ -3,8 +3,8 @@
 Gradients through the whole model are tested where a train step is compiled anyway (each
 compile of the whole model's gradient costs minutes of the suite): that every parameter but
 the official dead branches moves in one step and that loss and gradient norm are finite
-(``test_train.py``), that both op forms give the same step (``test_backends.py``), and that
-bfloat16 gradients are finite and close to float32's (``test_bfloat16.py``).
+(``test_train.py``), and that both op forms give the same step and bfloat16 gradients are
+finite and close to float32's (``test_train_step_variants.py``, one shared float32 step).
 """
 
 import functools

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from conftest import full_xla_optimization
 from ctmvs_jax.data import cameras as cam
 from ctmvs_jax.data import io, layouts, samples, synthetic
 from ctmvs_jax.data.render import (BOX, CYLINDER, ELLIPSOID, SUPERSAMPLE, render_view,
@@ -18,6 +19,15 @@ from ctmvs_jax.data.render import (BOX, CYLINDER, ELLIPSOID, SUPERSAMPLE, render
 from ctmvs_jax.data.textures import texture_atlas, texture_names
 
 H, W, V = 128, 160, 7
+
+
+@pytest.fixture(scope="module", autouse=True)
+def fully_optimised():
+    """The whole module as users render: the exact-depth bound holds with XLA's optimisations
+    (cylinder residual 1.1e-3 of 2e-3) but not without them (2.02e-3: no fused multiply-adds in
+    the grazing rays' quadratic, 2026-12-23)."""
+    with full_xla_optimization():
+        yield
 
 
 @pytest.fixture(scope="module")
