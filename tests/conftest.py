@@ -12,9 +12,9 @@ os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
 # XLA's backend (LLVM) optimisation off for the whole session and every subprocess it starts:
 # compiling is most of the suite's time, and this takes 33-37 % off each compile of a train step
 # (measured 2026-12-23, AMD EPYC AVX2: 56.9 -> 38.2 s for the small model's CPU-tuned step,
-# 83.9 -> 52.6 s for its plain-XLA one; the suite 1,548 -> 962 s). The HLO, and so what each test
+# 83.9 -> 52.6 s for its plain-XLA one; the suite 1,064 -> 893 s). The HLO, and so what each test
 # asserts about the program, is the same; float rounding may differ in the last bits (no fused
-# multiply-adds), which only the tests that use ``full_xla_optimization`` are sensitive to.
+# multiply-adds): two tests were sensitive to it, and they use ``full_xla_optimization``.
 # ``JAX_DISABLE_MOST_OPTIMIZATIONS=0`` runs the suite fully optimised.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
