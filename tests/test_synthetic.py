@@ -24,8 +24,8 @@ H, W, V = 128, 160, 7
 @pytest.fixture(scope="module", autouse=True)
 def fully_optimised():
     """The whole module as users render: the exact-depth bound holds with XLA's optimisations
-    (cylinder residual 1.1e-3 of 2e-3) but not without them (2.02e-3: no fused multiply-adds in
-    the grazing rays' quadratic, 2026-12-23)."""
+    (a cylinder's largest residual 1.06e-3 of 2e-3) but not without them (2.02e-3, 2026-12-23;
+    presumably its side wall's quadratic ``b*b - a*c``, which cancels for grazing rays)."""
     with full_xla_optimization():
         yield
 
