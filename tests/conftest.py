@@ -39,24 +39,6 @@ jax.config.update("jax_default_matmul_precision", "highest")
 jax.config.update("jax_compilation_cache_dir", os.environ[SESSION_CACHE_ENV])  # if imported before
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-
-
-@contextlib.contextmanager
-def full_xla_optimization():
-    """XLA fully optimised inside the block (in-process and in subprocesses started there), as
-    users run it: for tests whose assertions sit near float32 rounding of rendered scenes (a
-    cylinder's grazing intersections; SfM registering a marginal view). Compiled programs are
-    dropped on entry and exit, so nothing compiled in the other mode is reused."""
-    previous = jax.config.values["jax_disable_most_optimizations"]
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("JAX_DISABLE_MOST_OPTIMIZATIONS", "0")
-        jax.clear_caches()
-        jax.config.update("jax_disable_most_optimizations", False)
-        try:
-            yield
-        finally:
-            jax.config.update("jax_disable_most_optimizations", previous)
-            jax.clear_caches()
 SHARED_DIR = REPO_ROOT.parent / "shared"
 
 
@@ -80,6 +62,24 @@ def fixture_model_config(meta):
 
 
 # ------------------------------------------------------------------ shared helpers of the tests
+
+@contextlib.contextmanager
+def full_xla_optimization():
+    """XLA fully optimised inside the block (in-process and in subprocesses started there), as
+    users run it: for tests whose assertions sit near float32 rounding of rendered scenes (a
+    cylinder's grazing intersections; SfM registering a marginal view). Compiled programs are
+    dropped on entry and exit, so nothing compiled in the other mode is reused."""
+    previous = jax.config.values["jax_disable_most_optimizations"]
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("JAX_DISABLE_MOST_OPTIMIZATIONS", "0")
+        jax.clear_caches()
+        jax.config.update("jax_disable_most_optimizations", False)
+        try:
+            yield
+        finally:
+            jax.config.update("jax_disable_most_optimizations", previous)
+            jax.clear_caches()
+
 
 TWO_DEVICE_XLA_FLAGS = "--xla_force_host_platform_device_count=2"
 
@@ -179,7 +179,6 @@ def sideways_rig(batch, views, height, width):
 def random_like(tree, seed: int, scale: float = 0.3):
     """``tree``'s shapes and dtypes (arrays or ``jax.ShapeDtypeStruct``) filled with seeded
     normal noise of standard deviation ``scale``."""
-    import jax
     import jax.numpy as jnp
     import numpy as np
 
@@ -190,7 +189,6 @@ def random_like(tree, seed: int, scale: float = 0.3):
 def assert_trees_close(got, want, what: str, atol=None, rtol: float = 2e-4):
     """Leaf by leaf ``|got - want| <= atol + rtol |want|``; ``atol`` defaults to 2e-5 of the
     leaf's largest ``|want|`` (float32 noise of two orders of summation). Names the leaf."""
-    import jax
     import numpy as np
 
     for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(got), jax.tree.leaves(want)):
@@ -198,3 +196,16 @@ def assert_trees_close(got, want, what: str, atol=None, rtol: float = 2e-4):
         scale = max(np.abs(y).max(), 1e-6)
         np.testing.assert_allclose(x, y, rtol=rtol, atol=2e-5 * scale if atol is None else atol,
                                    err_msg=f"{what} {jax.tree_util.keystr(path)}")
+
+
+def adam_first_moments(opt_state) -> dict:
+    """``{params path: mu}`` of an optax Adam state (after one step ``(1 - b1) * (g + wd * p)``:
+    the gradient up to known terms); frozen parameters have none."""
+    import numpy as np
+
+    moments = {}
+    for path, x in jax.tree_util.tree_leaves_with_path(opt_state):
+        names = [getattr(k, "name", None) for k in path]
+        if "mu" in names:
+            moments[tuple(k.key for k in path[names.index("mu") + 1:])] = np.asarray(x)
+    return moments

@@ -28,7 +28,7 @@ import pytest
 
 from flax.traverse_util import flatten_dict, unflatten_dict
 
-from conftest import load_script, small_model_config, start_on_two_devices
+from conftest import adam_first_moments, load_script, small_model_config, start_on_two_devices
 from ctmvs_jax import convert, weights
 from ctmvs_jax import train as T
 from ctmvs_jax.config import Config, DataConfig, LossConfig, OptimConfig, TrainConfig, get_preset
@@ -177,17 +177,6 @@ def one_device_step(setup, first_batch):
     return jax.device_get(jax.tree.map(lambda x: x[0], new_state)), jax.device_get(metrics)
 
 
-def _adam_first_moments(opt_state) -> dict:
-    """``{params path: mu}`` (``0.1 * (g + wd * p)`` after one step: the gradient up to known
-    terms); frozen parameters have none."""
-    moments = {}
-    for path, x in jax.tree_util.tree_leaves_with_path(opt_state):
-        names = [getattr(k, "name", None) for k in path]
-        if "mu" in names:
-            moments[tuple(k.key for k in path[names.index("mu") + 1:])] = np.asarray(x)
-    return moments
-
-
 def test_pmap_on_two_devices_equals_one_device_on_the_concatenated_batch(two_device_step,
                                                                          one_device_step, setup):
     process, out_path = two_device_step
@@ -206,8 +195,8 @@ def test_pmap_on_two_devices_equals_one_device_on_the_concatenated_batch(two_dev
     # of its tensor's max while the whole gradient agrees to ~1e-5; tensors whose gradient is
     # structurally zero (a DCN bias before a train-mode BatchNorm) hold pure rounding noise,
     # hence the floor relative to the largest gradient.
-    two_mu = _adam_first_moments(two["state"].opt_state)
-    one_mu = _adam_first_moments(one_state.opt_state)
+    two_mu = adam_first_moments(two["state"].opt_state)
+    one_mu = adam_first_moments(one_state.opt_state)
     assert set(two_mu) == set(one_mu) == set(flatten_dict(one_state.params)) - DEAD_BRANCHES
     floor = 1e-6 * max(np.abs(b).max() for b in one_mu.values())
     for path, b in one_mu.items():
@@ -250,7 +239,7 @@ def test_one_step_updates_all_but_the_dead_branches(setup, one_device_step):
     # (1 - b1) * (g + wd * p), so g comes back from it up to float rounding.
     optim = make_config(Path(".")).optim
     grads = [mu / (1 - optim.adam_b1) - optim.weight_decay * np.asarray(before[path])
-             for path, mu in _adam_first_moments(new_state.opt_state).items()]
+             for path, mu in adam_first_moments(new_state.opt_state).items()]
     np.testing.assert_allclose(metrics["grad_norm"][0],
                                np.sqrt(sum(np.sum(np.square(g, dtype=np.float64)) for g in grads)),
                                rtol=1e-4)
