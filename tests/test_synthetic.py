@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 import trimesh
 
-from conftest import full_xla_optimization
 from ctmvs_jax.data import cameras as cam
 from ctmvs_jax.data import io, layouts, samples, synthetic
 from ctmvs_jax.data.render import (BOX, CYLINDER, ELLIPSOID, SUPERSAMPLE, render_view,
@@ -19,15 +18,6 @@ from ctmvs_jax.data.render import (BOX, CYLINDER, ELLIPSOID, SUPERSAMPLE, render
 from ctmvs_jax.data.textures import texture_atlas, texture_names
 
 H, W, V = 128, 160, 7
-
-
-@pytest.fixture(scope="module", autouse=True)
-def fully_optimised():
-    """The whole module as users render: the exact-depth bound holds with XLA's optimisations
-    (a cylinder's largest residual 1.06e-3 of 2e-3) but not without them (2.02e-3, 2026-12-23;
-    presumably its side wall's quadratic ``b*b - a*c``, which cancels for grazing rays)."""
-    with full_xla_optimization():
-        yield
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +78,10 @@ def test_depth_is_exact_on_the_analytic_surfaces(scene):
             residual = np.abs(q.max(-1) - 1)
         else:
             residual = np.minimum(np.abs(np.hypot(q[:, 0], q[:, 1]) - 1), np.abs(q[:, 2] - 1))
-        assert residual.max() < 2e-3, (k, residual.max())
+        # Largest residuals over seeds 0-11, 2 views each, 128x160 (2026-12-24, with and without
+        # XLA's optimisations alike): ellipsoids 1.5e-5, boxes 7.4e-5, cylinders 4.0e-5 (the
+        # textbook quadratic left 1.9e-4 and 3.0e-3).
+        assert residual.max() < 3e-4, (k, residual.max())
         checked += 1
     assert checked >= 4
 

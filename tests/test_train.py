@@ -188,7 +188,6 @@ def test_pmap_on_two_devices_equals_one_device_on_the_concatenated_batch(two_dev
     assert two["replicas_equal"], "the devices' states diverged"
     for key in ("loss/total", "loss/stage1/ce", "loss/stage3/fm", "stage3/abs_depth_error"):
         np.testing.assert_allclose(two["metrics"][key][0], one_metrics[key][0], rtol=2e-5, err_msg=key)
-    np.testing.assert_allclose(two["metrics"]["grad_norm"][0], one_metrics["grad_norm"][0], rtol=1e-4)
     # Gradients (through Adam's first moment): float32 reduction-order noise only. Train-mode
     # gradients of this network amplify rounding noise (nearly uniform probabilities, ReLU and
     # BatchNorm kinks; see test_train_parity.py), so a single element may move by a few percent
@@ -213,6 +212,16 @@ def test_pmap_on_two_devices_equals_one_device_on_the_concatenated_batch(two_dev
     # through clipped ratios). Without the gradient pmean each device would keep its own
     # sample's gradient, O(1) away.
     assert relative <= 5e-3, relative
+    # Each run's grad_norm is the norm of the gradient it applied (the devices' mean, not a mean
+    # of per-device norms). Across the runs the norms differ by at most their gradients'
+    # difference (bounded above): measured 1.4e-5 and 1.3e-4 relative on two data sets, while
+    # the gradients moved 6.5e-4 and 2.7e-3 (2026-12-24, AVX2).
+    optim = make_config(Path(".")).optim
+    start = flatten_dict(jax.device_get(setup.state.params))
+    for run_mu, run_metrics in ((two_mu, two["metrics"]), (one_mu, one_metrics)):
+        applied = flat({p: m / (1 - optim.adam_b1) - optim.weight_decay * start[p]
+                        for p, m in run_mu.items()})
+        np.testing.assert_allclose(run_metrics["grad_norm"][0], np.linalg.norm(applied), rtol=1e-4)
     for a, b in zip(jax.tree.leaves(two["state"].batch_stats), jax.tree.leaves(one_state.batch_stats)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
     # An Adam step-1 update is -lr * sign(g + wd * p): where the gradient is clearly away from 0
