@@ -14,7 +14,7 @@ os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
 # (measured 2026-12-23, AMD EPYC AVX2: 56.9 -> 38.2 s for the small model's CPU-tuned step,
 # 83.9 -> 52.6 s for its plain-XLA one; the suite 1,064 -> 893 s). The HLO, and so what each test
 # asserts about the program, is the same; float rounding may differ in the last bits (no fused
-# multiply-adds): two tests were sensitive to it, and they use ``full_xla_optimization``.
+# multiply-adds): the SfM test's photos are sensitive to it and render in ``full_xla_optimization``.
 # ``JAX_DISABLE_MOST_OPTIMIZATIONS=0`` runs the suite fully optimised.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
@@ -66,8 +66,8 @@ def fixture_model_config(meta):
 @contextlib.contextmanager
 def full_xla_optimization():
     """XLA fully optimised inside the block (in-process and in subprocesses started there), as
-    users run it: for tests whose assertions sit near float32 rounding of rendered scenes (a
-    cylinder's grazing intersections; SfM registering a marginal view). Compiled programs are
+    users run it: for tests whose assertions sit near float32 rounding of rendered scenes (SfM
+    matches change with single pixels of the photos). Compiled programs are
     dropped on entry and exit, so nothing compiled in the other mode is reused."""
     previous = jax.config.values["jax_disable_most_optimizations"]
     with pytest.MonkeyPatch.context() as patch:
