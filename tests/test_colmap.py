@@ -432,3 +432,20 @@ def test_command_line_named_spelling_and_usage_errors(setup, tmp_path, capsys):
             colmap.main(argv)
         assert info.value.code == 2
         assert "error:" in capsys.readouterr().err
+
+
+def test_command_line_passes_the_sfm_options(tmp_path, monkeypatch, capsys):
+    """The photos route hands its SfM options to ``reconstruct`` (replaced here: no pycolmap)."""
+    calls = []
+
+    def fake_reconstruct(images, out, **options):
+        calls.append(options)
+        raise colmap.SfmError("stopped by the test")
+
+    monkeypatch.setattr(colmap.cli, "reconstruct", fake_reconstruct)
+    photos = ["--images", str(tmp_path), "--out", str(tmp_path.parent / "scene")]
+    assert colmap.main(photos) == 2
+    assert colmap.main(photos + ["--no-guided-matching", "--peak-threshold", "0.01"]) == 2
+    assert "stopped by the test" in capsys.readouterr().err
+    assert (calls[0]["guided_matching"], calls[0]["peak_threshold"]) == (True, colmap.PEAK_THRESHOLD)
+    assert (calls[1]["guided_matching"], calls[1]["peak_threshold"]) == (False, 0.01)

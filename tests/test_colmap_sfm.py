@@ -7,7 +7,7 @@ undistortion). Checks:
 
 - the recovered cameras match the GT after a similarity (Umeyama on the camera centres):
   rotation error < 1 degree, centres within 1 % of the scene size (the GT cloud's bounding-box
-  diagonal; measured 0.39 degrees and 0.28 % on 2026-12-24; COLMAP meets these bounds on some
+  diagonal; measured 0.33 degrees and 0.32 % on 2026-12-24; COLMAP meets these bounds on some
   seeds only, see the ``scene`` fixture); the blank photo is reported as dropped;
 - COLMAP's own points project through the converted cams onto its undistorted keypoints (the
   conversion's conventions, independently of COLMAP's accuracy);
@@ -15,14 +15,14 @@ undistortion). Checks:
   divided by the similarity's scale, fused with the converted cams and ``pair.txt``, give a cloud
   that, mapped by the same similarity, lies on the GT cloud: more than 60 % of the GT pixels
   survive the consistency check and their median distance is < 0.25 % of the scene size
-  (measured 77 % and 0.105 % on 2026-12-24, 71-72 % and 0.10-0.13 % over three SfM runs of
-  point-sampled photos before; the same cams with the focal length
+  (measured 79 % and 0.15 % on 2026-12-24, 71-72 % and 0.10-0.13 % over three SfM runs of
+  point-sampled photos before guided matching; the same cams with the focal length
   5 % off give 55 % and 0.24 %, 10 % off 38 % and 0.40 %; a camera-to-world / world-to-camera
   mix-up or a K at another resolution far worse) -- the cameras checked through fusion,
   independently of the network;
 - ``eval.py`` with the shipped checkpoint on the converted scene (the ``synthetic`` preset:
   96x160 for these 320x255 undistorted images, 3 consistent views to fuse) gives a cloud whose
-  median distance to the GT cloud is under 10 % of the scene size: measured 0.16 % with the
+  median distance to the GT cloud is under 10 % of the scene size: measured 0.20 % with the
   checkpoint shipped since 2026-12-21 on these photos (0.43 % on point-sampled ones; 3.3 % with
   the 320-iteration checkpoint before it), 105 % with
   every sweep 1.8x too deep (a wrong depth range). The
@@ -76,12 +76,13 @@ def umeyama(src: np.ndarray, dst: np.ndarray):
 
 @pytest.fixture(scope="module")
 def scene():
-    # COLMAP on these rendered scenes is reliable for some seeds only (narrow field of view,
+    # COLMAP on these rendered scenes is accurate for some seeds only (narrow field of view,
     # ~250-450 points per image, focal length and distortion estimated): over seeds 11-18 at
-    # this size (2026-12-24) 2-3 of 8 met the camera bounds below, point-sampled or with the
-    # generators' 3x3 box filter alike, and which ones moved with single pixels of the photos
-    # (a renderer change moved seed 11 from 0.36 % to 2.3 % point-sampled, 0.28 % filtered).
-    # Seed 11 with the box filter is one that holds; the converter's own conventions are
+    # this size (2026-12-24) 2-3 of 8 met the camera bounds below with COLMAP's own settings,
+    # point-sampled or with the generators' 3x3 box filter alike, and which ones moved with
+    # single pixels of the photos (a renderer change moved seed 11 from 0.36 % to 2.3 %
+    # point-sampled, 0.28 % filtered); 4 of 8 with ``reconstruct``'s guided matching (seeds
+    # 11-26: 5 of 16, the rest 1.4-2.6 % off). Seed 11 with the box filter is one that holds; the converter's own conventions are
     # checked without COLMAP's accuracy in test_sparse_points_reproject_through_the_cams.
     # Rendered fully optimised, as users render (photos that differ in a few pixels give COLMAP
     # other matches).
@@ -135,6 +136,8 @@ def test_layout_and_dropped_photo(sfm, photos):
     assert (out / "pair.txt").is_file() and (out / "sparse" / "cameras.bin").is_file()
     meta = json.loads((out / "sfm.json").read_text())
     assert meta["dropped"] == [BLANK] and set(meta["seconds"]) == set(colmap.sfm.PHASES)
+    assert meta["settings"]["guided_matching"] is colmap.GUIDED_MATCHING is True
+    assert meta["settings"]["peak_threshold"] == colmap.PEAK_THRESHOLD
     assert colmap.read_model(out / "sparse").cameras[1].model == "PINHOLE"  # undistorted
     assert sorted(p.name for p in out.parent.iterdir()) == ["scan1"]  # no temporary folders
 
@@ -166,8 +169,8 @@ def test_sparse_points_reproject_through_the_cams(sfm, converted):
         u, w, _ = cam.project(xyz, converted["intrinsics"][v], converted["extrinsics"][v])
         errors = np.linalg.norm(np.stack([u, w], -1) - (image.xys[seen] - 0.5), axis=1)
         medians.append(np.median(errors))
-    # Per-view medians measured 0.11-0.19 px (2026-12-24); the same cams with COLMAP's pixel
-    # centres (no half-pixel shift) 0.71-0.74 px; a K at another resolution or a transposed
+    # Per-view medians measured 0.13-0.22 px (2026-12-24; 0.11-0.19 without guided matching,
+    # where the same cams with COLMAP's pixel centres, no half-pixel shift, gave 0.71-0.74 px); a K at another resolution or a transposed
     # rotation is off by tens of pixels.
     assert max(medians) < 0.4, np.round(medians, 3)
 
@@ -247,6 +250,8 @@ def test_too_few_and_mixed_size_photos(scene, tmp_path):
         io.write_image(few / f"view_{v:02d}.png", scene.images[v, 0])
     with pytest.raises(colmap.SfmError, match="found 2 image.*at least 3"):
         colmap.reconstruct(few, tmp_path / "out", progress=False)
+    with pytest.raises(ValueError, match="peak_threshold > 0, got 0"):
+        colmap.reconstruct(few, tmp_path / "out", peak_threshold=0.0, progress=False)
     with pytest.raises(ValueError, match="inside the photos folder"):
         colmap.reconstruct(few, few / "scene", progress=False)
     io.write_image(few / "small.png", scene.images[2, 0][::2, ::2])

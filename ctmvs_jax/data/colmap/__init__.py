@@ -21,7 +21,8 @@ from .formats import (MODEL_FILES, POINT2D_DTYPE, read_cameras_binary, read_came
                       read_points3d_text)
 from .model import (CAMERA_MODEL_IDS, CAMERA_MODELS, CameraModel, ColmapCamera, ColmapImage,
                     ColmapModel, Points3D, UnsupportedCameraError, qvec_to_rotmat, rotmat_to_qvec)
-from .sfm import EXHAUSTIVE_MAX_IMAGES, SfmError, SfmResult, reconstruct, require_pycolmap
+from .sfm import (EXHAUSTIVE_MAX_IMAGES, GUIDED_MATCHING, PEAK_THRESHOLD, SfmError, SfmResult,
+                  reconstruct, require_pycolmap)
 from .cli import main
 
 __all__ = [
@@ -31,5 +32,5 @@ __all__ = [
     "read_images_binary", "read_points3d_text", "read_points3d_binary", "pinhole_intrinsic",
     "observations", "observation_depths", "depth_ranges", "view_selection",
     "camera_distance_scale", "scaled_model", "ConversionResult", "convert",
-    "EXHAUSTIVE_MAX_IMAGES", "SfmError", "SfmResult", "reconstruct", "require_pycolmap", "main",
+    "EXHAUSTIVE_MAX_IMAGES", "GUIDED_MATCHING", "PEAK_THRESHOLD", "SfmError", "SfmResult", "reconstruct", "require_pycolmap", "main",
 ]

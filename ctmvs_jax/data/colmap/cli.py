@@ -25,7 +25,8 @@ from pathlib import Path
 
 from ..io import MVSFormatError
 from .conversion import convert
-from .sfm import CAMERA_MODELS_FOR_SFM, EXHAUSTIVE_MAX_IMAGES, SfmError, reconstruct
+from .sfm import (CAMERA_MODELS_FOR_SFM, EXHAUSTIVE_MAX_IMAGES, PEAK_THRESHOLD, SfmError,
+                  reconstruct)
 
 __all__ = ["build_parser", "main"]
 
@@ -62,6 +63,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="longest side for SIFT extraction (default 3200)")
     sfm.add_argument("--max-features", type=int, default=8192,
                      help="SIFT features per image (default 8192)")
+    sfm.add_argument("--peak-threshold", type=float, default=PEAK_THRESHOLD,
+                     help=f"SIFT contrast threshold (default {PEAK_THRESHOLD:.4g}; COLMAP's own "
+                          f"0.0067 finds fewer features on weak texture)")
+    sfm.add_argument("--no-guided-matching", action="store_true",
+                     help="skip guided matching (2-4x faster matching, less robust)")
     sfm.add_argument("--min-registered", type=float, default=0.5,
                      help="fraction of the photos the model must register (default 0.5)")
     sfm.add_argument("--seed", type=int, default=0, help="COLMAP's random seed (default 0)")
@@ -140,6 +146,8 @@ def main(argv: list[str] | None = None) -> int:
             result = reconstruct(images, out, camera_model=args.camera_model,
                                  matcher=args.matcher, max_image_size=args.max_image_size,
                                  max_num_features=args.max_features,
+                                 peak_threshold=args.peak_threshold,
+                                 guided_matching=not args.no_guided_matching,
                                  min_registered=args.min_registered, seed=args.seed,
                                  num_threads=args.threads, verbose=args.verbose, **options)
     except (ImportError, SfmError, MVSFormatError, FileNotFoundError, FileExistsError,

@@ -4,7 +4,8 @@
 
 1. SIFT feature extraction (one shared camera, ``camera_model``, default SIMPLE_RADIAL);
 2. matching: exhaustive up to :data:`EXHAUSTIVE_MAX_IMAGES` images, sequential (in file-name
-   order, as a video or a walk around the object gives them) beyond;
+   order, as a video or a walk around the object gives them) beyond; guided by each pair's
+   verified geometry (see :data:`GUIDED_MATCHING`);
 3. incremental mapping; the model with the most registered images is kept;
 4. undistortion to PINHOLE (``colmap image_undistorter``);
 5. conversion (:func:`ctmvs_jax.data.colmap.conversion.convert`): images, cams with per-view
@@ -35,7 +36,7 @@ from .conversion import (ConversionResult, check_output_folder, convert, replace
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["EXHAUSTIVE_MAX_IMAGES", "IMAGE_SUFFIXES", "CAMERA_MODELS_FOR_SFM", "SfmError",
+__all__ = ["EXHAUSTIVE_MAX_IMAGES", "PEAK_THRESHOLD", "GUIDED_MATCHING", "IMAGE_SUFFIXES", "CAMERA_MODELS_FOR_SFM", "SfmError",
            "SfmResult", "require_pycolmap", "list_images", "image_sizes", "reconstruct"]
 
 # Exhaustive matching costs N (N - 1) / 2 pairs, sequential about 10 + log2(N) per image. Measured
@@ -43,6 +44,15 @@ __all__ = ["EXHAUSTIVE_MAX_IMAGES", "IMAGE_SUFFIXES", "CAMERA_MODELS_FOR_SFM", "
 # image to extract. At 60 images exhaustive is 1770 pairs (~12 min), sequential ~800 (~5 min);
 # below that the saving is small and exhaustive does not depend on the file order.
 EXHAUSTIVE_MAX_IMAGES = 60
+# SIFT's peak threshold (COLMAP's default 0.02 / 3, lowered by a third: more features on weakly
+# textured surfaces) and guided matching (a second matching pass along each verified pair's
+# epipolar geometry). Measured together on 16 rendered scenes (seeds 11-26, 14 photos at
+# 320x256, 2026-12-24): COLMAP's defaults gave a wrong model (camera centres 16-50 % of the
+# scene size off, or 2 photos registered) on 6, these on none (centres at most 2.6 % off);
+# either alone did not help (the threshold: 3 wrong of seeds 11-18; guided: 2 of 11-16). The
+# price is matching time: 1.1-5x (0.6-3.5 s -> 0.7-11.6 s per scene there).
+PEAK_THRESHOLD = 0.02 / 3 / 1.5
+GUIDED_MATCHING = True
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
 # Perspective models that undistortion turns into PINHOLE.
 CAMERA_MODELS_FOR_SFM = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV",
@@ -189,6 +199,7 @@ class _Phases:
 
 def reconstruct(images_dir: PathLike, out: PathLike, *, camera_model: str = "SIMPLE_RADIAL",
                 matcher: str = "auto", max_image_size: int = 3200, max_num_features: int = 8192,
+                peak_threshold: float = PEAK_THRESHOLD, guided_matching: bool = GUIDED_MATCHING,
                 min_registered: float = 0.5, seed: int = 0, num_threads: int = -1,
                 overwrite: bool = False, progress: bool = True, verbose: bool = False,
                 **convert_options) -> SfmResult:
@@ -204,6 +215,9 @@ def reconstruct(images_dir: PathLike, out: PathLike, *, camera_model: str = "SIM
         sequential), ``"exhaustive"`` or ``"sequential"`` (file-name order).
       max_image_size, max_num_features: SIFT extraction limits (longest side in pixels;
         features per image).
+      peak_threshold: SIFT's contrast threshold (:data:`PEAK_THRESHOLD`; COLMAP's own 0.0067).
+      guided_matching: match each verified pair again along its epipolar geometry
+        (:data:`GUIDED_MATCHING`; False: COLMAP's default, faster).
       min_registered: the fraction of the photos the model must register (at least 3 images);
         fewer is an :class:`SfmError` naming the dropped ones; some dropped is a warning.
       seed: COLMAP's random seed; num_threads: -1 for all cores.
@@ -223,6 +237,8 @@ def reconstruct(images_dir: PathLike, out: PathLike, *, camera_model: str = "SIM
     if matcher not in ("auto", "exhaustive", "sequential"):
         raise ValueError(f"reconstruct: matcher must be 'auto', 'exhaustive' or 'sequential', "
                          f"got {matcher!r}")
+    if not peak_threshold > 0:
+        raise ValueError(f"reconstruct: expected peak_threshold > 0, got {peak_threshold}")
     if not 0.0 <= min_registered <= 1.0:
         raise ValueError(f"reconstruct: expected 0 <= min_registered <= 1, got {min_registered}")
     names = list_images(images_dir)
@@ -247,6 +263,7 @@ def reconstruct(images_dir: PathLike, out: PathLike, *, camera_model: str = "SIM
             extraction.num_threads = num_threads
             extraction.max_image_size = max_image_size
             extraction.sift.max_num_features = max_num_features
+            extraction.sift.peak_threshold = peak_threshold
             pycolmap.extract_features(database, images_dir, image_names=names,
                                       camera_mode=pycolmap.CameraMode.SINGLE,
                                       reader_options=reader, extraction_options=extraction)
@@ -254,6 +271,7 @@ def reconstruct(images_dir: PathLike, out: PathLike, *, camera_model: str = "SIM
             phase("matching")
             matching = pycolmap.FeatureMatchingOptions()
             matching.num_threads = num_threads
+            matching.guided_matching = guided_matching
             if matcher == "exhaustive":
                 pycolmap.match_exhaustive(database, matching_options=matching)
             else:
@@ -288,7 +306,8 @@ def reconstruct(images_dir: PathLike, out: PathLike, *, camera_model: str = "SIM
         phase(None)
         settings = dict(images_dir=str(images_dir.resolve()), camera_model=camera_model,
                         matcher=matcher, max_image_size=max_image_size,
-                        max_num_features=max_num_features, min_registered=min_registered,
+                        max_num_features=max_num_features, peak_threshold=peak_threshold,
+                        guided_matching=guided_matching, min_registered=min_registered,
                         seed=seed, image_size=list(size), pycolmap=pycolmap.__version__)
         (scene / "sfm.json").write_text(json.dumps(
             {"settings": settings, "images": names, "registered": kept, "dropped": dropped,
