@@ -447,5 +447,5 @@ def test_command_line_passes_the_sfm_options(tmp_path, monkeypatch, capsys):
     assert colmap.main(photos) == 2
     assert colmap.main(photos + ["--no-guided-matching", "--peak-threshold", "0.01"]) == 2
     assert "stopped by the test" in capsys.readouterr().err
-    assert (calls[0]["guided_matching"], calls[0]["peak_threshold"]) == (True, colmap.PEAK_THRESHOLD)
-    assert (calls[1]["guided_matching"], calls[1]["peak_threshold"]) == (False, 0.01)
+    options = [(call["guided_matching"], call["peak_threshold"]) for call in calls]
+    assert options == [(True, colmap.PEAK_THRESHOLD), (False, 0.01)]

@@ -82,8 +82,9 @@ def scene():
     # point-sampled or with the generators' 3x3 box filter alike, and which ones moved with
     # single pixels of the photos (a renderer change moved seed 11 from 0.36 % to 2.3 %
     # point-sampled, 0.28 % filtered); 4 of 8 with ``reconstruct``'s guided matching (seeds
-    # 11-26: 5 of 16, the rest 1.4-2.6 % off). Seed 11 with the box filter is one that holds; the converter's own conventions are
-    # checked without COLMAP's accuracy in test_sparse_points_reproject_through_the_cams.
+    # 11-26: 5 of 16, the rest 1.4-2.6 % off). Seed 11 with the box filter is one that holds;
+    # the converter's own conventions are checked without COLMAP's accuracy in
+    # test_sparse_points_reproject_through_the_cams.
     # Rendered fully optimised, as users render (photos that differ in a few pixels give COLMAP
     # other matches).
     with full_xla_optimization():
@@ -170,8 +171,8 @@ def test_sparse_points_reproject_through_the_cams(sfm, converted):
         errors = np.linalg.norm(np.stack([u, w], -1) - (image.xys[seen] - 0.5), axis=1)
         medians.append(np.median(errors))
     # Per-view medians measured 0.13-0.22 px (2026-12-24; 0.11-0.19 without guided matching,
-    # where the same cams with COLMAP's pixel centres, no half-pixel shift, gave 0.71-0.74 px); a K at another resolution or a transposed
-    # rotation is off by tens of pixels.
+    # where the same cams with COLMAP's pixel centres, no half-pixel shift, gave 0.71-0.74 px);
+    # a K at another resolution or a transposed rotation is off by tens of pixels.
     assert max(medians) < 0.4, np.round(medians, 3)
 
 

@@ -32,5 +32,6 @@ __all__ = [
     "read_images_binary", "read_points3d_text", "read_points3d_binary", "pinhole_intrinsic",
     "observations", "observation_depths", "depth_ranges", "view_selection",
     "camera_distance_scale", "scaled_model", "ConversionResult", "convert",
-    "EXHAUSTIVE_MAX_IMAGES", "GUIDED_MATCHING", "PEAK_THRESHOLD", "SfmError", "SfmResult", "reconstruct", "require_pycolmap", "main",
+    "EXHAUSTIVE_MAX_IMAGES", "GUIDED_MATCHING", "PEAK_THRESHOLD", "SfmError", "SfmResult",
+    "reconstruct", "require_pycolmap", "main",
 ]

@@ -67,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help=f"SIFT contrast threshold (default {PEAK_THRESHOLD:.4g}; COLMAP's own "
                           f"0.0067 finds fewer features on weak texture)")
     sfm.add_argument("--no-guided-matching", action="store_true",
-                     help="skip guided matching (2-4x faster matching, less robust)")
+                     help="skip guided matching (up to 5x faster matching, less robust)")
     sfm.add_argument("--min-registered", type=float, default=0.5,
                      help="fraction of the photos the model must register (default 0.5)")
     sfm.add_argument("--seed", type=int, default=0, help="COLMAP's random seed (default 0)")

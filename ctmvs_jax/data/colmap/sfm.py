@@ -36,12 +36,13 @@ from .conversion import (ConversionResult, check_output_folder, convert, replace
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["EXHAUSTIVE_MAX_IMAGES", "PEAK_THRESHOLD", "GUIDED_MATCHING", "IMAGE_SUFFIXES", "CAMERA_MODELS_FOR_SFM", "SfmError",
-           "SfmResult", "require_pycolmap", "list_images", "image_sizes", "reconstruct"]
+__all__ = ["EXHAUSTIVE_MAX_IMAGES", "PEAK_THRESHOLD", "GUIDED_MATCHING", "IMAGE_SUFFIXES",
+           "CAMERA_MODELS_FOR_SFM", "SfmError", "SfmResult", "require_pycolmap", "list_images",
+           "image_sizes", "reconstruct"]
 
 # Exhaustive matching costs N (N - 1) / 2 pairs, sequential about 10 + log2(N) per image. Measured
-# on 2 busy CPU cores at ~10k SIFT features per image (1280x1024): 0.40 s per pair, 2.1 s per
-# image to extract. At 60 images exhaustive is 1770 pairs (~12 min), sequential ~800 (~5 min);
+# on 2 busy CPU cores at ~10k SIFT features per image (1280x1024), without guided matching
+# (below; it costs up to 5x the matching): 0.40 s per pair, 2.1 s per image to extract. At 60 images exhaustive is 1770 pairs (~12 min), sequential ~800 (~5 min);
 # below that the saving is small and exhaustive does not depend on the file order.
 EXHAUSTIVE_MAX_IMAGES = 60
 # SIFT's peak threshold (COLMAP's default 0.02 / 3, lowered by a third: more features on weakly
