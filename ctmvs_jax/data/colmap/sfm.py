@@ -50,8 +50,10 @@ EXHAUSTIVE_MAX_IMAGES = 60
 # epipolar geometry). Measured together on 16 rendered scenes (seeds 11-26, 14 photos at
 # 320x256, 2026-12-24): COLMAP's defaults gave a wrong model (camera centres 16-50 % of the
 # scene size off, or 2 photos registered) on 6, these on none (centres at most 2.6 % off);
-# either alone did not help (the threshold: 3 wrong of seeds 11-18; guided: 2 of 11-16). The
-# price is matching time: 1.1-5x (0.6-3.5 s -> 0.7-11.6 s per scene there).
+# either alone did not help (the threshold: 3 wrong of seeds 11-18; guided: 2 of 11-16). A rate,
+# not a guarantee: started from the true focal length instead of COLMAP's guess, the same
+# settings went wrong on 2 of the 16. The price is matching time: 1.1-5x (0.6-3.5 s -> 0.7-11.6
+# s per scene there).
 PEAK_THRESHOLD = 0.02 / 3 / 1.5
 GUIDED_MATCHING = True
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
