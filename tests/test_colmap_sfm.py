@@ -82,9 +82,9 @@ def scene():
     # point-sampled or with the generators' 3x3 box filter alike, and which ones moved with
     # single pixels of the photos (a renderer change moved seed 11 from 0.36 % to 2.3 %
     # point-sampled, 0.28 % filtered); 4 of 8 with ``reconstruct``'s guided matching (seeds
-    # 11-26: 5 of 16, the rest 1.4-2.6 % off). Seed 11 with the box filter is one that holds;
-    # the converter's own conventions are checked without COLMAP's accuracy in
-    # test_sparse_points_reproject_through_the_cams.
+    # 11-26: 5 of 16, the rest 0.9-2.6 % and 1.4-2.3 degrees off). Seed 11 with the box
+    # filter is one that holds; the converter's own conventions are checked without COLMAP's
+    # accuracy in test_sparse_points_reproject_through_the_cams.
     # Rendered fully optimised, as users render (photos that differ in a few pixels give COLMAP
     # other matches).
     with full_xla_optimization():
