@@ -209,3 +209,15 @@ def adam_first_moments(opt_state) -> dict:
         if "mu" in names:
             moments[tuple(k.key for k in path[names.index("mu") + 1:])] = np.asarray(x)
     return moments
+
+
+def adam_step_gradients(opt_state, params, optim) -> dict:
+    """``{params path: g}`` after one optax Adam step from ``params`` (a params tree): the
+    gradient recovered from the first moment, ``mu / (1 - b1) - weight_decay * p`` (``optim``: an
+    ``OptimConfig``, coupled L2 decay as ``training.optim``); frozen parameters have none."""
+    import numpy as np
+    from flax.traverse_util import flatten_dict
+
+    start = flatten_dict(jax.device_get(params))
+    return {path: mu / (1 - optim.adam_b1) - optim.weight_decay * np.asarray(start[path])
+            for path, mu in adam_first_moments(opt_state).items()}

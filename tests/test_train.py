@@ -28,7 +28,8 @@ import pytest
 
 from flax.traverse_util import flatten_dict, unflatten_dict
 
-from conftest import adam_first_moments, load_script, small_model_config, start_on_two_devices
+from conftest import (adam_first_moments, adam_step_gradients, load_script, small_model_config,
+                      start_on_two_devices)
 from ctmvs_jax import convert, weights
 from ctmvs_jax import train as T
 from ctmvs_jax.config import Config, DataConfig, LossConfig, OptimConfig, TrainConfig, get_preset
@@ -212,16 +213,15 @@ def test_pmap_on_two_devices_equals_one_device_on_the_concatenated_batch(two_dev
     # through clipped ratios). Without the gradient pmean each device would keep its own
     # sample's gradient, O(1) away.
     assert relative <= 5e-3, relative
-    # Each run's grad_norm is the norm of the gradient it applied (the devices' mean, not a mean
-    # of per-device norms). Across the runs the norms differ by at most their gradients'
-    # difference (bounded above): measured 1.4e-5 and 1.3e-4 relative on two data sets, while
-    # the gradients moved 6.5e-4 and 2.7e-3 (2026-12-24, AVX2).
-    optim = make_config(Path(".")).optim
-    start = flatten_dict(jax.device_get(setup.state.params))
-    for run_mu, run_metrics in ((two_mu, two["metrics"]), (one_mu, one_metrics)):
-        applied = flat({p: m / (1 - optim.adam_b1) - optim.weight_decay * start[p]
-                        for p, m in run_mu.items()})
-        np.testing.assert_allclose(run_metrics["grad_norm"][0], np.linalg.norm(applied), rtol=1e-4)
+    # The two-device grad_norm is the norm of the gradient it applied (the devices' mean, not a
+    # mean of per-device norms; the one-device run's is checked in
+    # test_one_step_updates_all_but_the_dead_branches). Across the runs the norms differ by at
+    # most their gradients' difference (bounded above): measured 1.4e-5 and 1.3e-4 relative on
+    # two data sets, while the gradients moved 6.5e-4 and 2.7e-3 (2026-12-24, AVX2).
+    applied = adam_step_gradients(two["state"].opt_state, setup.state.params,
+                                  make_config(Path(".")).optim)
+    np.testing.assert_allclose(two["metrics"]["grad_norm"][0], np.linalg.norm(flat(applied)),
+                               rtol=1e-4)
     for a, b in zip(jax.tree.leaves(two["state"].batch_stats), jax.tree.leaves(one_state.batch_stats)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
     # An Adam step-1 update is -lr * sign(g + wd * p): where the gradient is clearly away from 0
@@ -246,9 +246,8 @@ def test_one_step_updates_all_but_the_dead_branches(setup, one_device_step):
     np.testing.assert_allclose(metrics["lr"][0], 1e-3 / 3, rtol=1e-6)
     # grad_norm is the gradients' L2 norm: after one step Adam's first moment is
     # (1 - b1) * (g + wd * p), so g comes back from it up to float rounding.
-    optim = make_config(Path(".")).optim
-    grads = [mu / (1 - optim.adam_b1) - optim.weight_decay * np.asarray(before[path])
-             for path, mu in adam_first_moments(new_state.opt_state).items()]
+    grads = adam_step_gradients(new_state.opt_state, setup.state.params,
+                                make_config(Path(".")).optim).values()
     np.testing.assert_allclose(metrics["grad_norm"][0],
                                np.sqrt(sum(np.sum(np.square(g, dtype=np.float64)) for g in grads)),
                                rtol=1e-4)

@@ -18,9 +18,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from flax.traverse_util import flatten_dict, unflatten_dict
+from flax.traverse_util import unflatten_dict
 
-from conftest import (adam_first_moments, assert_trees_close, random_like, small_model_config,
+from conftest import (adam_step_gradients, assert_trees_close, random_like, small_model_config,
                       tiny_train_batch)
 from ctmvs_jax import train as T
 from ctmvs_jax.config import LossConfig, OptimConfig
@@ -77,9 +77,7 @@ def step_result(variant: str) -> dict:
                                              schedule=T.learning_rate_schedule(OPTIM, 10),
                                              axis_name=None))
     new_state, metrics, depth = jax.device_get(step(T.create_train_state(variables, tx), batch))
-    params = flatten_dict(jax.device_get(variables["params"]))
-    grads = unflatten_dict({path: mu / (1 - OPTIM.adam_b1) - OPTIM.weight_decay * params[path]
-                            for path, mu in adam_first_moments(new_state.opt_state).items()})
+    grads = unflatten_dict(adam_step_gradients(new_state.opt_state, variables["params"], OPTIM))
     return {"params": new_state.params, "batch_stats": new_state.batch_stats, "grads": grads,
             "loss": metrics["loss/total"], "grad_norm": metrics["grad_norm"], "depth": depth}
 

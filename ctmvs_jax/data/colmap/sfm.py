@@ -42,8 +42,9 @@ __all__ = ["EXHAUSTIVE_MAX_IMAGES", "PEAK_THRESHOLD", "GUIDED_MATCHING", "IMAGE_
 
 # Exhaustive matching costs N (N - 1) / 2 pairs, sequential about 10 + log2(N) per image. Measured
 # on 2 busy CPU cores at ~10k SIFT features per image (1280x1024), without guided matching
-# (below; it costs up to 5x the matching): 0.40 s per pair, 2.1 s per image to extract. At 60 images exhaustive is 1770 pairs (~12 min), sequential ~800 (~5 min);
-# below that the saving is small and exhaustive does not depend on the file order.
+# (below; it costs up to 5x the matching): 0.40 s per pair, 2.1 s per image to extract. At 60
+# images exhaustive is 1770 pairs (~12 min), sequential ~800 (~5 min); below that the saving is
+# small and exhaustive does not depend on the file order.
 EXHAUSTIVE_MAX_IMAGES = 60
 # SIFT's peak threshold (COLMAP's default 0.02 / 3, lowered by a third: more features on weakly
 # textured surfaces) and guided matching (a second matching pass along each verified pair's
