@@ -37,9 +37,9 @@ CONFIGS = {
 
 
 def run_one(name: str, repeats: int, remat: bool, ops: str = "auto") -> dict:
-    from ctmvs_jax.compilation import set_cpu_xla_flags
+    from ctmvs_jax.compilation import prepare_cpu_process
 
-    set_cpu_xla_flags()  # as the CLIs (CTMVS_JAX_CPU_XLA_FLAGS=0: XLA's defaults)
+    prepare_cpu_process()  # as the CLIs (CTMVS_JAX_CPU_XLA_FLAGS / _CPU_MALLOC=0: off)
     import jax
     import numpy as np
 

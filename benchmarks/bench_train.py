@@ -14,7 +14,10 @@ cache and trains. ``peak_memory_gb`` is the peak RSS during the timed steps on C
 ``VmHWM`` reset after the first step: the JAX runtime, the compiled step, model, optimiser state
 and batch, but not the compiler's working memory, which ``process_peak_rss_gb`` includes) and
 ``peak_bytes_in_use`` on accelerators. Times are after compilation, median of ``--repeats``
-steps. ``--loss ce`` drops the FM loss (the
+steps. ``minor_page_faults_per_step`` and ``system_s_per_step`` are the kernel's share of the
+timed steps (``getrusage``), ``cpu_malloc`` whether glibc's allocator settings
+(:func:`ctmvs_jax.compilation.set_cpu_malloc`) were applied: ``CTMVS_JAX_CPU_MALLOC=0`` runs
+without them, for an A/B across processes. ``--loss ce`` drops the FM loss (the
 official timing's loss: CE on the three stages). Usage::
 
     python benchmarks/bench_train.py                    # 3-128-160, 5-512-640 with / without remat
@@ -129,9 +132,11 @@ def timed_step(train_step, state, batch):
 
 def run_one(name: str, repeats: int, remat: bool, dtype: str, loss: str, cache: str,
             ops: str = "auto") -> dict:
-    from ctmvs_jax.compilation import set_cpu_xla_flags
+    from ctmvs_jax.compilation import prepare_cpu_process
 
-    set_cpu_xla_flags()  # as the CLIs (CTMVS_JAX_CPU_XLA_FLAGS=0: XLA's defaults)
+    prepared = prepare_cpu_process()  # as the CLIs (CTMVS_JAX_CPU_XLA_FLAGS / _CPU_MALLOC=0: off)
+    import resource
+
     import jax
     import numpy as np
 
@@ -149,9 +154,11 @@ def run_one(name: str, repeats: int, remat: bool, dtype: str, loss: str, cache: 
     # step, state, batch -- but not the compiler's working memory).
     reset = device.platform == "cpu" and reset_peak_rss()
     runs = []
+    usage_before = resource.getrusage(resource.RUSAGE_SELF)
     for _ in range(repeats):
         state, metrics, seconds = timed_step(train_step, state, batch)
         runs.append(seconds)
+    usage = resource.getrusage(resource.RUSAGE_SELF)
     median = float(np.median(runs))
     return {"bench": "train_step", "config": name, "views": views, "height": height,
             "width": width, "remat": remat, "dtype": dtype, "loss": loss, "ops": ops,
@@ -161,6 +168,9 @@ def run_one(name: str, repeats: int, remat: bool, dtype: str, loss: str, cache: 
             "peak_memory_gb": peak_memory_gb(device), "process_peak_rss_gb": lifetime_peak_gb,
             "memory_kind": ("peak_bytes_in_use" if device.platform != "cpu" else
                             "peak_rss_during_steps" if reset else "process_peak_rss"),
+            "minor_page_faults_per_step": (usage.ru_minflt - usage_before.ru_minflt) / repeats,
+            "system_s_per_step": (usage.ru_stime - usage_before.ru_stime) / repeats,
+            "cpu_malloc": prepared["malloc"],
             "device": device.platform, "device_kind": device.device_kind, "jax": jax.__version__}
 
 
@@ -168,9 +178,9 @@ def run_ab(name: str, repeats: int, remat: bool, dtype: str, loss: str, ops: str
            overrides) -> dict:
     """``--versus``: variants A (the flags) and B (plus ``overrides``) compiled and timed in
     alternating pairs in this process (see the module docstring)."""
-    from ctmvs_jax.compilation import set_cpu_xla_flags
+    from ctmvs_jax.compilation import prepare_cpu_process
 
-    set_cpu_xla_flags()
+    prepare_cpu_process()
     import jax
     import numpy as np
 

@@ -73,9 +73,9 @@ def main():
     if unknown:
         parser.error(f"--modules: unknown {unknown}; expected any of {sorted(DIFFERENTIATED)}")
 
-    from ctmvs_jax.compilation import set_cpu_xla_flags
+    from ctmvs_jax.compilation import prepare_cpu_process
 
-    set_cpu_xla_flags()  # as the CLIs
+    prepare_cpu_process()  # as the CLIs
     import flax.linen as nn
     import jax
     import jax.numpy as jnp

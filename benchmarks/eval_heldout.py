@@ -36,9 +36,9 @@ def main(argv=None) -> int:
                         help="config override for both clouds (repeatable), e.g. fusion.thres_view=4")
     args = parser.parse_args(argv)
 
-    from ctmvs_jax.compilation import set_cpu_xla_flags
+    from ctmvs_jax.compilation import prepare_cpu_process
 
-    set_cpu_xla_flags()  # as the CLIs
+    prepare_cpu_process()  # as the CLIs
     from ctmvs_jax import demo, weights
     from ctmvs_jax.config import get_preset
     from ctmvs_jax.evaluation import run_evaluation

@@ -1,4 +1,5 @@
-"""JAX's persistent compilation cache, and XLA:CPU's flags, for the CLIs, the demo and the notebook.
+"""JAX's persistent compilation cache, XLA:CPU's flags and glibc's allocator settings, for the
+CLIs, the demo, the benchmarks and the notebook.
 
 A forward (N=3, 128x160) compiles in about 9 s and a train step in about 52 s on a quiet
 2-core XLA:CPU; with the cache warm a second process loads the compiled executables from disk
@@ -11,11 +12,14 @@ Call :func:`enable_compilation_cache` once, before the first compilation::
     enable_compilation_cache("/tmp/xla")    # another directory
     enable_compilation_cache(enabled=False) # off (also: CTMVS_JAX_COMPILATION_CACHE=0)
 
-and :func:`set_cpu_xla_flags` before JAX's first computation (the CLIs do both).
+and :func:`set_cpu_xla_flags` before JAX's first computation; the CLIs do both, and
+:func:`prepare_cpu_process` adds :func:`set_cpu_malloc` (for long runs of many executions).
 """
 
 from __future__ import annotations
 
+import ctypes
+import importlib.util
 import os
 from pathlib import Path
 
@@ -28,6 +32,14 @@ CPU_XLA_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=",)
 """XLA:CPU flags :func:`set_cpu_xla_flags` adds: no YNNPACK library fusions (XLA:CPU then runs
 dots and convolutions with its own kernels). Measured on 2026-12-20 (AMD EPYC, AVX2, 2 cores, one
 window, see the README): forward N=5 512x640 26.8 -> 19.0 s and peak RSS 1.59 -> 1.31 GB."""
+
+
+CPU_MALLOC_SWITCH_ENV = "CTMVS_JAX_CPU_MALLOC"  # "0", "false", "no" or "off" leaves malloc as is
+# glibc's mallopt() parameters (<malloc.h>) and the values set_cpu_malloc gives them.
+_M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8
+CPU_MALLOC_SETTINGS = ((_M_ARENA_MAX, 1), (_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, 2**31 - 1))
+"""One arena for all threads, no ``mmap`` for large blocks, no trimming of the heap's top."""
+ACCELERATOR_PLUGINS = ("jax_plugins", "libtpu")  # JAX's GPU plugins live in ``jax_plugins``
 
 
 def _switched_off(variable: str) -> bool:
@@ -68,6 +80,61 @@ def set_cpu_xla_flags(enabled: bool = True) -> bool:
     flags += [flag for flag in CPU_XLA_FLAGS if flag.split("=", 1)[0] not in names]
     os.environ["XLA_FLAGS"] = " ".join(flags)
     return True
+
+
+def _accelerator_expected() -> bool:
+    """Whether JAX will run on something else than the CPU: ``$JAX_PLATFORMS`` names another
+    platform first, or (unset) a GPU or TPU plugin is installed."""
+    platforms = os.environ.get("JAX_PLATFORMS", "").strip()
+    if platforms:
+        return platforms.split(",")[0].strip().lower() != "cpu"
+    return any(importlib.util.find_spec(name) is not None for name in ACCELERATOR_PLUGINS)
+
+
+def set_cpu_malloc(enabled: bool = True) -> bool:
+    """Let glibc's ``malloc`` keep freed memory for reuse (:data:`CPU_MALLOC_SETTINGS`).
+
+    XLA:CPU allocates a program's buffers afresh at every execution. With glibc's defaults each
+    large one is a fresh ``mmap`` (or a thread arena's heap, unmapped again when it empties), so
+    the kernel hands out zeroed pages one fault at a time on first touch, at every step: a
+    128x160 train step (N=3) took ~121,000 minor page faults (~475 MB) and 0.3-0.4 s of system
+    time each. With one arena that neither maps large blocks separately nor trims, a step reuses
+    the pages of the step before: no faults. What that saves depends on the hour: on this
+    project's shared 2-core VM a fault costs far more when the host is busy, and in such a
+    window the step ran 23-38 % faster (6 of 6 pairs); in a quiet one it ran as fast as without
+    (8 pairs, 0.94-1.04). The cost is compile time, the heap without ``mmap`` serving the
+    compiler's large blocks: a train-step compile took 7-22 % longer (three pairs, 3x the system
+    time), so it pays off over many executions (training, evaluating a data set: the CLIs apply
+    it) and not in the test suite or the notebook, which mostly compile. Freed memory goes back
+    to the system only at exit; the peak is the same (README, "glibc's allocator").
+
+    Returns whether the settings were applied. Does nothing, returning False, when ``enabled`` is
+    False, ``$CTMVS_JAX_CPU_MALLOC`` is ``0``/``false``/``no``/``off``, the C library is not
+    glibc, JAX is going to run on an accelerator (``$JAX_PLATFORMS``, or an installed GPU/TPU
+    plugin), or JAX's backends already started in this process (their threads already have
+    their arenas: call it before the first JAX computation).
+    """
+    if (not enabled or _switched_off(CPU_MALLOC_SWITCH_ENV) or _accelerator_expected()
+            or _backends_started()):
+        return False
+    try:
+        libc = ctypes.CDLL(None)
+        libc.gnu_get_libc_version  # noqa: B018 (glibc only: musl and others lack it)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    return all(mallopt(parameter, value) == 1 for parameter, value in CPU_MALLOC_SETTINGS)
+
+
+def prepare_cpu_process() -> dict[str, bool]:
+    """:func:`set_cpu_xla_flags` and :func:`set_cpu_malloc`: what the CLIs and the benchmarks
+    call before JAX's first computation (the notebook calls the first only). Each can be
+    switched off by its environment variable; neither does anything once JAX's backends
+    started.
+
+    Returns ``{"xla_flags": ..., "malloc": ...}``, what each of the two returned."""
+    return {"xla_flags": set_cpu_xla_flags(), "malloc": set_cpu_malloc()}
 
 
 def enable_compilation_cache(directory: str | os.PathLike | None = None, enabled: bool = True,

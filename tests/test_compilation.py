@@ -1,4 +1,5 @@
-"""The persistent compilation cache switch and XLA:CPU's flags (``ctmvs_jax.compilation``)."""
+"""The persistent compilation cache switch, XLA:CPU's flags and glibc's allocator settings
+(``ctmvs_jax.compilation``)."""
 
 import os
 import subprocess
@@ -56,9 +57,11 @@ print("ynn" in jax.jit(conv).lower(x, k).compile().as_text())
 
 
 def _fresh_python(script: str) -> str:
-    """Run ``script`` in a new CPU-only process without this process's XLA_FLAGS; its stdout."""
+    """Run ``script`` in a new CPU-only process without this process's XLA_FLAGS and allocator
+    settings; its stdout."""
     env = {k: v for k, v in os.environ.items()
-           if k not in ("XLA_FLAGS", "JAX_PLATFORMS", compilation.CPU_FLAGS_SWITCH_ENV)}
+           if k not in ("XLA_FLAGS", "JAX_PLATFORMS", "GLIBC_TUNABLES",
+                        compilation.CPU_FLAGS_SWITCH_ENV, compilation.CPU_MALLOC_SWITCH_ENV)}
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                             env={**env, "JAX_PLATFORMS": "cpu"}, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
@@ -85,3 +88,50 @@ def test_cpu_xla_flags_take_effect_in_a_fresh_process():
         assert jax.device_count() == 2
     """) + CONV_SCRIPT
     assert _fresh_python(script).splitlines()[-1] == "False"
+
+
+MALLOC_FAULTS_SCRIPT = """
+import ctypes, resource
+libc = ctypes.CDLL(None)
+libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, (ctypes.c_size_t,)
+libc.free.argtypes = (ctypes.c_void_p,)
+SIZE = 64 << 20  # a large buffer, as XLA:CPU allocates for every execution
+
+def allocate_touch_free():
+    block = libc.malloc(SIZE)
+    ctypes.memset(block, 1, SIZE)
+    libc.free(block)
+
+allocate_touch_free()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+allocate_touch_free()
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+def test_cpu_malloc_reuses_freed_pages_in_a_fresh_process():
+    """glibc's defaults map a large block afresh at each allocation (a page fault per page on
+    first touch); after ``set_cpu_malloc`` a second allocation reuses the first one's pages.
+    Switched off by the environment, or with JAX headed for an accelerator, nothing changes."""
+    default_faults = int(_fresh_python(MALLOC_FAULTS_SCRIPT).splitlines()[-1])
+    assert default_faults >= 32  # 64 MB: 16,384 pages of 4 KB (32 huge pages at the least)
+    script = textwrap.dedent("""
+        import os
+        from ctmvs_jax import compilation
+        os.environ[compilation.CPU_MALLOC_SWITCH_ENV] = "off"
+        assert not compilation.set_cpu_malloc()
+        os.environ[compilation.CPU_MALLOC_SWITCH_ENV] = "1"
+        os.environ["JAX_PLATFORMS"] = "cuda,cpu"
+        assert not compilation.set_cpu_malloc()
+        os.environ["JAX_PLATFORMS"] = "cpu"
+        assert compilation.set_cpu_malloc()
+    """)
+    tuned_faults = int(_fresh_python(script + MALLOC_FAULTS_SCRIPT).splitlines()[-1])
+    assert tuned_faults * 10 < default_faults, (tuned_faults, default_faults)
+
+
+def test_cpu_malloc_after_backends_started_changes_nothing(monkeypatch):
+    jax.devices()  # this process's backends (and their threads) are running
+    monkeypatch.delenv(compilation.CPU_MALLOC_SWITCH_ENV, raising=False)
+    monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+    assert not compilation.set_cpu_malloc()

@@ -36,11 +36,12 @@ def add_cache_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def apply_cache_arguments(args: argparse.Namespace) -> None:
-    """Turn the cache on (or off) as the flags say, before anything compiles; and XLA:CPU's
-    flags (:func:`ctmvs_jax.compilation.set_cpu_xla_flags`), where JAX has not started yet."""
-    from ctmvs_jax.compilation import enable_compilation_cache, set_cpu_xla_flags
+    """Turn the cache on (or off) as the flags say, before anything compiles; and XLA:CPU's flags
+    and glibc's allocator settings (:func:`ctmvs_jax.compilation.prepare_cpu_process`), where
+    JAX has not started yet."""
+    from ctmvs_jax.compilation import enable_compilation_cache, prepare_cpu_process
 
-    set_cpu_xla_flags()
+    prepare_cpu_process()
     enable_compilation_cache(args.compilation_cache, enabled=not args.no_compilation_cache)
 
 
