@@ -43,6 +43,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -135,8 +136,6 @@ def run_one(name: str, repeats: int, remat: bool, dtype: str, loss: str, cache: 
     from ctmvs_jax.compilation import prepare_cpu_process
 
     prepared = prepare_cpu_process()  # as the CLIs (CTMVS_JAX_CPU_XLA_FLAGS / _CPU_MALLOC=0: off)
-    import resource
-
     import jax
     import numpy as np
 
