@@ -11,9 +11,10 @@ the ops in flight at that instant, split evenly between them. Per step, in secon
 
 ``by_module`` groups by forward (``fwd``) or backward (``bwd``, the transposed part of the
 program) and the first ``--depth`` Flax module names of the op's path (``(outside the model)``:
-the loss and the optimiser update; ``? (no op_name)``: what XLA made itself, such as copies and
-the reduce-window stages of long reductions); ``by_kernel`` by the instruction's
-name without its number. ``covered_s`` is the part of the step in which some op was in flight
+the loss and the optimiser update; an instruction XLA made without an ``op_name``, such as the
+convolutions of a convolution's gradients, counts for the module of its first named operand:
+``inferred_module_s`` says how much time that covers, ``? (no op_name)`` what stays unnamed);
+``by_kernel`` by the instruction's name without its number. ``covered_s`` is the part of the step in which some op was in flight
 (the rest is the runtime between ops).
 
 Why in flight and not the events' durations: XLA:CPU runs convolutions and matrix products
@@ -52,17 +53,38 @@ NOT_AN_OP = ("ThunkExecutor", "ThreadpoolListener", "Wait for", "$", "PjitFuncti
 # op_name parts that are transformations or control flow, not Flax modules.
 NOT_A_MODULE = re.compile(r"^(while|body|cond|closed_call|checkpoint|rematted_computation|"
                           r"branch_\d+_fun|.*[()].*|.*\..*)$")
-INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%([\w.\-]+) = .*?op_name=\"([^\"]*)\"")
+INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%([\w.\-]+) = (.*)$")
+OP_NAME = re.compile(r'op_name="([^"]*)"')
+OPERAND = re.compile(r"%([\w.\-]+)")
 
 
-def instruction_op_names(hlo_text: str) -> dict[str, str]:
-    """``{instruction name: op_name}`` of an optimised HLO module's text."""
-    names = {}
+def instruction_op_names(hlo_text: str) -> tuple[dict[str, str], set[str]]:
+    """``({instruction name: op_name}, inferred)`` of an optimised HLO module's text.
+
+    Instructions that XLA rewrote without metadata (e.g. the convolutions it makes of a
+    convolution's gradients) take the ``op_name`` of their first operand that has one, up to
+    three operands deep; ``inferred`` names them."""
+    names, operands = {}, {}
     for line in hlo_text.splitlines():
         match = INSTRUCTION.match(line)
-        if match:
-            names[match.group(1)] = match.group(2)
-    return names
+        if not match:
+            continue
+        name, rest = match.groups()
+        op_name = OP_NAME.search(rest)
+        if op_name:
+            names[name] = op_name.group(1)
+        operands[name] = OPERAND.findall(rest.split(", metadata=")[0])
+    inferred = set()
+    for name in [n for n in operands if n not in names]:  # text order: operands come first
+        frontier = operands[name]
+        for _ in range(3):
+            found = next((names[o] for o in frontier if o in names), None)
+            if found is not None:
+                names[name] = found
+                inferred.add(name)
+                break
+            frontier = [n for o in frontier for n in operands.get(o, ())]
+    return names, inferred
 
 
 def module_of(op_name: str | None, depth: int) -> str:
@@ -134,7 +156,7 @@ def profile(config_name: str, steps: int, depth: int, top: int, loss: str, overr
     start = time.perf_counter()
     compiled = train_step.lower(state, batch).compile()
     compile_s = time.perf_counter() - start
-    op_names = instruction_op_names(compiled.as_text())
+    op_names, inferred = instruction_op_names(compiled.as_text())
     for _ in range(2):  # warm: the first steps fault in the runtime's buffers
         state, metrics, _ = compiled(state, batch)
     jax.block_until_ready(metrics)
@@ -159,6 +181,7 @@ def profile(config_name: str, steps: int, depth: int, top: int, loss: str, overr
     shares, covered = wall_shares(intervals, windows)
     per_step = 1e-6 / steps  # microseconds over all steps -> seconds per step
     by_module, by_kernel = collections.Counter(), collections.Counter()
+    inferred_s = sum(share for name, share in shares.items() if name in inferred) * per_step
     for name, share in shares.items():
         by_module[module_of(op_names.get(name), depth)] += share * per_step
         by_kernel[re.sub(r"\.\d+$", "", name)] += share * per_step
@@ -169,6 +192,7 @@ def profile(config_name: str, steps: int, depth: int, top: int, loss: str, overr
             "steps_s": [round((b - a) * 1e-6, 3) for a, b in windows],
             "covered_s": round(covered * per_step, 3), "compile_s": round(compile_s, 1),
             "ops_per_step": round(len(intervals) / steps), "async_markers": markers,
+            "inferred_module_s": round(inferred_s, 3),
             "by_module": rounded(by_module), "by_kernel": rounded(by_kernel),
             "device": device.platform, "device_kind": device.device_kind,
             "jax": jax.__version__}
