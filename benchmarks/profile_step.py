@@ -1,9 +1,10 @@
-"""Where the train step's wall time goes, by model module and by kernel, from a profiler trace.
+"""Where the train step's (or the forward's) wall time goes, by model module and by kernel.
 
-Compiles the library's pmapped train step as ``bench_train.py`` does, reads the ``op_name``
-that XLA keeps for every instruction of the optimised program (``compiled.as_text()``), traces
-``--steps`` steps with ``jax.profiler`` (perfetto JSON) and gives every instant of every step to
-the ops in flight at that instant, split evenly between them. Per step, in seconds::
+Compiles the library's pmapped train step as ``bench_train.py`` does (``--forward``: the
+inference forward of ``bench_model.py``), reads the ``op_name`` that XLA keeps for every
+instruction of the optimised program (``compiled.as_text()``), traces ``--steps`` steps with
+``jax.profiler`` (perfetto JSON) and gives every instant of every step to the ops in flight at
+that instant, split evenly between them. Per step, in seconds::
 
     {"bench": "train_step_profile", "config": "3-128-160", "steps_s": [...], "covered_s": ...,
      "by_module": {"bwd feature/out3_1": ..., "fwd DepthNet/dfga": ..., ...},
@@ -14,8 +15,10 @@ program) and the first ``--depth`` Flax module names of the op's path (``(outsid
 the loss and the optimiser update; an instruction XLA made without an ``op_name``, such as the
 convolutions of a convolution's gradients, counts for the module of its first named operand:
 ``inferred_module_s`` says how much time that covers, ``? (no op_name)`` what stays unnamed);
-``by_kernel`` by the instruction's name without its number. ``covered_s`` is the part of the step in which some op was in flight
-(the rest is the runtime between ops).
+``by_kernel`` by the instruction's name without its number. ``steps_s`` and ``covered_s`` are
+per traced step: the step's wall time and the part of it in which some op was in flight (the
+rest is the runtime between ops). Each step is traced on its own: one trace of two N=5 512x640
+forwards lost events (8.4 s of each 14-15 s forward covered), one trace of one covered all of it.
 
 Why in flight and not the events' durations: XLA:CPU runs convolutions and matrix products
 asynchronously on its Eigen thread pool. Their trace events mark the launch (tens of
@@ -28,6 +31,7 @@ Usage::
     python benchmarks/profile_step.py                       # 3-128-160, CE, 2 traced steps
     python benchmarks/profile_step.py --config 5-256-320 --depth 3 --top 40
     python benchmarks/profile_step.py --set model.remat_view_costs=false
+    python benchmarks/profile_step.py --forward --config 5-512-640   # inference instead
 """
 
 from __future__ import annotations
@@ -43,7 +47,8 @@ import sys
 import tempfile
 import time
 
-from bench_train import CONFIGS, bench_config, build_step, synthetic_batch  # benchmarks/ on path
+from bench_common import synthetic_inputs  # benchmarks/ is on sys.path
+from bench_train import CONFIGS, bench_config, build_step, synthetic_batch
 
 STEP_ANNOTATION = "ctmvs_jax_profiled_step"
 END_PREFIX = "end: "
@@ -53,6 +58,7 @@ NOT_AN_OP = ("ThunkExecutor", "ThreadpoolListener", "Wait for", "$", "PjitFuncti
 # op_name parts that are transformations or control flow, not Flax modules.
 NOT_A_MODULE = re.compile(r"^(while|body|cond|closed_call|checkpoint|rematted_computation|"
                           r"branch_\d+_fun|.*[()].*|.*\..*)$")
+MODEL_SCOPE = "CTMVSNet"  # the model's own scope (the forward's op_names start with it)
 INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%([\w.\-]+) = (.*)$")
 OP_NAME = re.compile(r'op_name="([^"]*)"')
 OPERAND = re.compile(r"%([\w.\-]+)")
@@ -95,7 +101,7 @@ def module_of(op_name: str | None, depth: int) -> str:
     # The path's last part is the primitive; a module seen twice (a rematerialised method's
     # scope repeats its module's name) counts once.
     parts = [p for p in op_name.split("/")[:-1] if p and not NOT_A_MODULE.match(p)]
-    parts = list(dict.fromkeys(parts))[:depth]
+    parts = [p for p in dict.fromkeys(parts) if p != MODEL_SCOPE][:depth]
     return f"{'bwd' if backward else 'fwd'} {'/'.join(parts) or '(outside the model)'}"
 
 
@@ -144,41 +150,85 @@ def wall_shares(intervals, windows) -> tuple[collections.Counter, float]:
     return shares, covered
 
 
-def profile(config_name: str, steps: int, depth: int, top: int, loss: str, overrides) -> dict:
-    from ctmvs_jax.compilation import prepare_cpu_process
-
-    prepare_cpu_process()
+def train_program(views: int, height: int, width: int, loss: str, overrides):
+    """``(compiled, run, compile_s)``: the compiled pmapped train step, a callable running one
+    step, and the seconds of lowering and compiling it."""
     import jax
 
-    views, height, width = CONFIGS[config_name]
     batch = synthetic_batch(views, height, width)
     train_step, state = build_step(bench_config(False, "float32", loss, "auto", overrides), batch)
     start = time.perf_counter()
     compiled = train_step.lower(state, batch).compile()
     compile_s = time.perf_counter() - start
-    op_names, inferred = instruction_op_names(compiled.as_text())
-    for _ in range(2):  # warm: the first steps fault in the runtime's buffers
-        state, metrics, _ = compiled(state, batch)
-    jax.block_until_ready(metrics)
+    carried = {"state": state}
+
+    def run():
+        carried["state"], metrics, _ = compiled(carried["state"], batch)
+        jax.block_until_ready(metrics)
+
+    return compiled, run, compile_s
+
+
+def forward_program(views: int, height: int, width: int, overrides):
+    """``(compiled, run, compile_s)`` of the jitted inference forward of ``bench_model.py``."""
+    import jax
+
+    from ctmvs_jax.model import CTMVSNet
+
+    model = CTMVSNet(bench_config(False, "float32", "full", "auto", overrides).model)
+    images, proj, depth_values = synthetic_inputs(views, height, width)
+    variables = jax.jit(model.init)(jax.random.PRNGKey(0), images, proj, depth_values)
+    forward = jax.jit(lambda v, i, p, d: model.apply(v, i, p, d)["depth"])
+    start = time.perf_counter()
+    compiled = forward.lower(variables, images, proj, depth_values).compile()
+    compile_s = time.perf_counter() - start
+    return compiled, lambda: jax.block_until_ready(compiled(variables, images, proj,
+                                                            depth_values)), compile_s
+
+
+def traced_events(run) -> list[dict]:
+    """The complete (``"X"``) events of a ``jax.profiler`` trace of one ``run()``."""
+    import jax
+
     with tempfile.TemporaryDirectory() as trace_dir:
         jax.profiler.start_trace(trace_dir, create_perfetto_trace=True)
-        for _ in range(steps):
-            with jax.profiler.TraceAnnotation(STEP_ANNOTATION):
-                state, metrics, _ = compiled(state, batch)
-                jax.block_until_ready(metrics)
+        with jax.profiler.TraceAnnotation(STEP_ANNOTATION):
+            run()
         jax.profiler.stop_trace()
         traces = glob.glob(os.path.join(trace_dir, "plugins", "profile", "*",
                                         "perfetto_trace.json.gz"))
         if not traces:
             raise RuntimeError(f"jax.profiler wrote no perfetto_trace.json.gz under {trace_dir}")
         with gzip.open(traces[0]) as handle:
-            events = [e for e in json.load(handle)["traceEvents"] if e.get("ph") == "X"]
-    windows = [(e["ts"], e["ts"] + e["dur"]) for e in events if e["name"] == STEP_ANNOTATION]
-    if len(windows) != steps:
-        raise RuntimeError(f"expected {steps} '{STEP_ANNOTATION}' events in the trace, "
-                           f"found {len(windows)}")
-    intervals, markers = op_intervals(events)
-    shares, covered = wall_shares(intervals, windows)
+            return [e for e in json.load(handle)["traceEvents"] if e.get("ph") == "X"]
+
+
+def profile(config_name: str, steps: int, depth: int, top: int, loss: str, overrides,
+            forward: bool = False) -> dict:
+    from ctmvs_jax.compilation import prepare_cpu_process
+
+    prepare_cpu_process()
+    import jax
+
+    views, height, width = CONFIGS[config_name]
+    compiled, run, compile_s = (forward_program(views, height, width, overrides) if forward
+                                else train_program(views, height, width, loss, overrides))
+    op_names, inferred = instruction_op_names(compiled.as_text())
+    for _ in range(2):  # warm: the first runs fault in the runtime's buffers
+        run()
+    shares, step_s, covered_s, ops, markers = collections.Counter(), [], [], 0, False
+    for _ in range(steps):  # one trace per step: a long trace overflows the profiler's buffer
+        events = traced_events(run)
+        windows = [(e["ts"], e["ts"] + e["dur"]) for e in events if e["name"] == STEP_ANNOTATION]
+        if len(windows) != 1:
+            raise RuntimeError(f"expected one '{STEP_ANNOTATION}' event in the trace, found "
+                               f"{len(windows)}")
+        intervals, step_markers = op_intervals(events)
+        step_shares, covered = wall_shares(intervals, windows)
+        shares.update(step_shares)
+        step_s.append(round((windows[0][1] - windows[0][0]) * 1e-6, 3))
+        covered_s.append(round(covered * 1e-6, 3))
+        ops, markers = ops + len(intervals), markers or step_markers
     per_step = 1e-6 / steps  # microseconds over all steps -> seconds per step
     by_module, by_kernel = collections.Counter(), collections.Counter()
     inferred_s = sum(share for name, share in shares.items() if name in inferred) * per_step
@@ -187,11 +237,11 @@ def profile(config_name: str, steps: int, depth: int, top: int, loss: str, overr
         by_kernel[re.sub(r"\.\d+$", "", name)] += share * per_step
     device = jax.devices()[0]
     rounded = lambda counter: {k: round(v, 4) for k, v in counter.most_common(top)}
-    return {"bench": "train_step_profile", "config": config_name, "views": views,
-            "height": height, "width": width, "loss": loss, "overrides": list(overrides),
-            "steps_s": [round((b - a) * 1e-6, 3) for a, b in windows],
-            "covered_s": round(covered * per_step, 3), "compile_s": round(compile_s, 1),
-            "ops_per_step": round(len(intervals) / steps), "async_markers": markers,
+    return {"bench": "forward_profile" if forward else "train_step_profile",
+            "config": config_name, "views": views, "height": height, "width": width,
+            "loss": None if forward else loss, "overrides": list(overrides),
+            "steps_s": step_s, "covered_s": covered_s, "compile_s": round(compile_s, 1),
+            "ops_per_step": round(ops / steps), "async_markers": markers,
             "inferred_module_s": round(inferred_s, 3),
             "by_module": rounded(by_module), "by_kernel": rounded(by_kernel),
             "device": device.platform, "device_kind": device.device_kind,
@@ -206,13 +256,15 @@ def main():
     parser.add_argument("--depth", type=int, default=2, help="module names kept per op path")
     parser.add_argument("--top", type=int, default=25, help="entries per grouping")
     parser.add_argument("--loss", default="ce", choices=["full", "ce"])
+    parser.add_argument("--forward", action="store_true",
+                        help="profile the inference forward (bench_model.py's) instead")
     parser.add_argument("--set", dest="overrides", nargs="+", default=[], metavar="OVERRIDE",
                         help="section.field=value overrides (train.py --set syntax)")
     args = parser.parse_args()
     if args.steps < 1:
         parser.error("--steps must be at least 1")
     print(json.dumps(profile(args.config, args.steps, args.depth, args.top, args.loss,
-                             args.overrides)), flush=True)
+                             args.overrides, args.forward)), flush=True)
 
 
 if __name__ == "__main__":
