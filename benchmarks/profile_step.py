@@ -141,12 +141,13 @@ def wall_shares(intervals, windows) -> tuple[collections.Counter, float]:
             if in_flight and time_us > previous:
                 each = (time_us - previous) / in_flight
                 for op, count in active.items():
-                    if count:
-                        shares[op] += each * count
+                    shares[op] += each * count
                 covered += time_us - previous
             previous = time_us
             active[name] += change
             in_flight += change
+            if not active[name]:
+                del active[name]
     return shares, covered
 
 
