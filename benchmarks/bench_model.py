@@ -36,6 +36,20 @@ CONFIGS = {
 }
 
 
+def build_forward(model_config, views: int, height: int, width: int):
+    """``(forward, args)``: the jitted inference forward (final depth) of ``CTMVSNet(model_config)``
+    on ``bench_common.synthetic_inputs`` with freshly initialised weights, and its arguments."""
+    import jax
+
+    from ctmvs_jax.model import CTMVSNet
+
+    model = CTMVSNet(model_config)
+    images, proj, depth_values = synthetic_inputs(views, height, width)
+    variables = jax.jit(model.init)(jax.random.PRNGKey(0), images, proj, depth_values)
+    forward = jax.jit(lambda v, i, p, d: model.apply(v, i, p, d)["depth"])
+    return forward, (variables, images, proj, depth_values)
+
+
 def run_one(name: str, repeats: int, remat: bool, ops: str = "auto") -> dict:
     from ctmvs_jax.compilation import prepare_cpu_process
 
@@ -44,7 +58,6 @@ def run_one(name: str, repeats: int, remat: bool, ops: str = "auto") -> dict:
     import numpy as np
 
     from ctmvs_jax.config import CTMVSNetConfig
-    from ctmvs_jax.model import CTMVSNet
 
     kind, views, height, width = CONFIGS[name]
     if kind == "train":
@@ -57,11 +70,8 @@ def run_one(name: str, repeats: int, remat: bool, ops: str = "auto") -> dict:
         with tempfile.TemporaryDirectory(prefix="bench_model_cache_") as cache:
             return run_train_step(name.split("-", 1)[1], repeats, remat, "float32", "ce", cache,
                                   ops)
-    model = CTMVSNet(CTMVSNetConfig(remat_cost_regularizer=remat, ops=ops))
-    images, proj, depth_values = synthetic_inputs(views, height, width)
-    variables = jax.jit(model.init)(jax.random.PRNGKey(0), images, proj, depth_values)
-    step = jax.jit(lambda v, i, p, d: model.apply(v, i, p, d)["depth"])
-    args = (variables, images, proj, depth_values)
+    step, args = build_forward(CTMVSNetConfig(remat_cost_regularizer=remat, ops=ops), views,
+                               height, width)
 
     start = time.perf_counter()
     jax.block_until_ready(step(*args))

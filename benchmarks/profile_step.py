@@ -47,7 +47,7 @@ import sys
 import tempfile
 import time
 
-from bench_common import synthetic_inputs  # benchmarks/ is on sys.path
+from bench_model import build_forward  # benchmarks/ is on sys.path
 from bench_train import CONFIGS, bench_config, build_step, synthetic_batch
 
 STEP_ANNOTATION = "ctmvs_jax_profiled_step"
@@ -171,20 +171,15 @@ def train_program(views: int, height: int, width: int, loss: str, overrides):
 
 
 def forward_program(views: int, height: int, width: int, overrides):
-    """``(compiled, run, compile_s)`` of the jitted inference forward of ``bench_model.py``."""
+    """``(compiled, run, compile_s)`` of ``bench_model.py``'s inference forward."""
     import jax
 
-    from ctmvs_jax.model import CTMVSNet
-
-    model = CTMVSNet(bench_config(False, "float32", "full", "auto", overrides).model)
-    images, proj, depth_values = synthetic_inputs(views, height, width)
-    variables = jax.jit(model.init)(jax.random.PRNGKey(0), images, proj, depth_values)
-    forward = jax.jit(lambda v, i, p, d: model.apply(v, i, p, d)["depth"])
+    model_config = bench_config(False, "float32", "full", "auto", overrides).model
+    forward, args = build_forward(model_config, views, height, width)
     start = time.perf_counter()
-    compiled = forward.lower(variables, images, proj, depth_values).compile()
+    compiled = forward.lower(*args).compile()
     compile_s = time.perf_counter() - start
-    return compiled, lambda: jax.block_until_ready(compiled(variables, images, proj,
-                                                            depth_values)), compile_s
+    return compiled, lambda: jax.block_until_ready(compiled(*args)), compile_s
 
 
 def traced_events(run) -> list[dict]:
