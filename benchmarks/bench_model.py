@@ -11,7 +11,10 @@ Prints one JSON object per line (machine-readable), e.g.::
 Each configuration runs in its own subprocess so that peak memory is per configuration (on CPU
 the peak RSS during the timed runs, i.e. everything resident but not the compiler's working
 memory, which ``process_peak_rss_gb`` includes; ``peak_bytes_in_use`` on accelerators). Times are after compilation, median of
-``--repeats`` runs (default 3). Usage::
+``--repeats`` runs (default 3); ``minor_page_faults_per_run`` and ``system_s_per_run`` are the
+kernel's share of the timed runs (``getrusage``), ``cpu_malloc`` whether glibc's allocator
+settings were applied (``eval.py``'s, ``workload="inference"``, for a forward; ``train.py``'s
+for the train step: :func:`ctmvs_jax.compilation.set_cpu_malloc`). Usage::
 
     python benchmarks/bench_model.py                  # all configurations
     python benchmarks/bench_model.py --only forward-3-128-160
@@ -22,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import time
@@ -53,13 +57,15 @@ def build_forward(model_config, views: int, height: int, width: int):
 def run_one(name: str, repeats: int, remat: bool, ops: str = "auto") -> dict:
     from ctmvs_jax.compilation import prepare_cpu_process
 
-    prepare_cpu_process()  # as the CLIs (CTMVS_JAX_CPU_XLA_FLAGS / _CPU_MALLOC=0: off)
+    kind, views, height, width = CONFIGS[name]
+    # as the CLIs: eval.py's allocator settings for a forward, train.py's for a train step
+    # (CTMVS_JAX_CPU_XLA_FLAGS / _CPU_MALLOC=0: off)
+    prepared = prepare_cpu_process("training" if kind == "train" else "inference")
     import jax
     import numpy as np
 
     from ctmvs_jax.config import CTMVSNetConfig
 
-    kind, views, height, width = CONFIGS[name]
     if kind == "train":
         # The library's own pmapped train step (CE loss, as the official timing), measured by
         # bench_train (one implementation of the training benchmark).
@@ -81,16 +87,21 @@ def run_one(name: str, repeats: int, remat: bool, ops: str = "auto") -> dict:
     reset = device.platform == "cpu" and reset_peak_rss()  # measure the runs, not the compiler
     resident_gb = peak_memory_gb(device) if reset else None  # before the runs (CPU)
     runs = []
+    usage_before = resource.getrusage(resource.RUSAGE_SELF)
     for _ in range(repeats):
         start = time.perf_counter()
         jax.block_until_ready(step(*args))
         runs.append(time.perf_counter() - start)
+    usage = resource.getrusage(resource.RUSAGE_SELF)
     return {"bench": kind, "config": name, "views": views, "height": height, "width": width,
             "remat": remat, "ops": ops, "median_s": float(np.median(runs)), "runs_s": runs,
             "compile_s": compile_s, "peak_memory_gb": peak_memory_gb(device),
             "process_peak_rss_gb": lifetime_peak_gb, "resident_before_runs_gb": resident_gb,
             "memory_kind": ("peak_bytes_in_use" if device.platform != "cpu" else
                             "peak_rss_during_runs" if reset else "process_peak_rss"),
+            "minor_page_faults_per_run": (usage.ru_minflt - usage_before.ru_minflt) / repeats,
+            "system_s_per_run": (usage.ru_stime - usage_before.ru_stime) / repeats,
+            "cpu_malloc": prepared["malloc"],
             "device": device.platform, "device_kind": device.device_kind,
             "jax": jax.__version__}
 

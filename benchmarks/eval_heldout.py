@@ -38,7 +38,7 @@ def main(argv=None) -> int:
 
     from ctmvs_jax.compilation import prepare_cpu_process
 
-    prepare_cpu_process()  # as the CLIs
+    prepare_cpu_process("inference")  # as eval.py
     from ctmvs_jax import demo, weights
     from ctmvs_jax.config import get_preset
     from ctmvs_jax.evaluation import run_evaluation

@@ -203,7 +203,7 @@ def profile(config_name: str, steps: int, depth: int, top: int, loss: str, overr
             forward: bool = False) -> dict:
     from ctmvs_jax.compilation import prepare_cpu_process
 
-    prepare_cpu_process()
+    prepare_cpu_process("inference" if forward else "training")  # as eval.py / train.py
     import jax
 
     views, height, width = CONFIGS[config_name]

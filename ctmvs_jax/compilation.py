@@ -36,9 +36,22 @@ window, see the README): forward N=5 512x640 26.8 -> 19.0 s and peak RSS 1.59 ->
 
 CPU_MALLOC_SWITCH_ENV = "CTMVS_JAX_CPU_MALLOC"  # "0", "false", "no" or "off" leaves malloc as is
 # glibc's mallopt() parameters (<malloc.h>) and the values set_cpu_malloc gives them.
-_M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8
-CPU_MALLOC_SETTINGS = ((_M_ARENA_MAX, 1), (_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, 2**31 - 1))
-"""One arena for all threads, no ``mmap`` for large blocks, no trimming of the heap's top."""
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -3, -4, -8
+LARGE_BLOCK_BYTES = 256 << 20
+"""Under ``workload="inference"``, blocks of at least this size are mapped afresh and returned
+at ``free`` (as glibc does by default). XLA:CPU gives a program one temporary buffer
+(``memory_analysis().temp_size_in_bytes``); for the default model's forward it is 0.085 GB at
+N=3 128x160 and 0.20 GB at N=5 256x320 (kept in the heap: mapped afresh at a 64 MiB threshold,
+the 128x160 forward took 0.72 s against 0.64 s), 0.74 GB at 512x640 and 2.23 GB at 864x1152
+(mapped)."""
+CPU_MALLOC_SETTINGS = {
+    "training": ((_M_ARENA_MAX, 1), (_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, 2**31 - 1)),
+    "inference": ((_M_ARENA_MAX, 1), (_M_MMAP_THRESHOLD, LARGE_BLOCK_BYTES),
+                  (_M_TRIM_THRESHOLD, 2**31 - 1)),
+}
+"""Per workload: one arena for all threads and no trimming of the heap's top; for
+``"training"`` no ``mmap`` at all, for ``"inference"`` ``mmap`` only for blocks of at least
+:data:`LARGE_BLOCK_BYTES`."""
 ACCELERATOR_PLUGINS = ("jax_plugins", "libtpu")  # JAX's GPU plugins live in ``jax_plugins``
 
 
@@ -91,7 +104,7 @@ def _accelerator_expected() -> bool:
     return any(importlib.util.find_spec(name) is not None for name in ACCELERATOR_PLUGINS)
 
 
-def set_cpu_malloc(enabled: bool = True) -> bool:
+def set_cpu_malloc(enabled: bool = True, workload: str = "training") -> bool:
     """Let glibc's ``malloc`` keep freed memory for reuse (:data:`CPU_MALLOC_SETTINGS`).
 
     XLA:CPU allocates a program's buffers afresh at every execution. With glibc's defaults each
@@ -101,19 +114,39 @@ def set_cpu_malloc(enabled: bool = True) -> bool:
     time each. With one arena that neither maps large blocks separately nor trims, a step reuses
     the pages of the step before: no faults. What that saves depends on the hour: on this
     project's shared 2-core VM a fault costs far more when the host is busy, and in such a
-    window the step ran 23-38 % faster (6 of 6 pairs); in a quiet one it ran as fast as without
-    (8 pairs, 0.94-1.04). The cost is compile time, the heap without ``mmap`` serving the
+    window the step ran 23-38 % faster (6 of 6 pairs); in a quiet one 0.94-1.04 (8 pairs), and
+    0.91x / 0.86x in two more rounds (2026-12-24 13:47-14:03 UTC; 4,100-4,400 faults per step
+    against 122,000). The cost is compile time, the heap without ``mmap`` serving the
     compiler's large blocks: a train-step compile took 7-22 % longer (three pairs, 3x the system
     time), so it pays off over many executions (training, evaluating a data set: the CLIs apply
-    it) and not in the test suite or the notebook, which mostly compile. Freed memory goes back
-    to the system only at exit; the peak is the same (README, "glibc's allocator").
+    it) and not in the test suite or the notebook, which mostly compile (README, "glibc's
+    allocator").
+
+    ``workload="inference"`` (``eval.py``, the demo, ``recalibrate``) maps blocks of
+    :data:`LARGE_BLOCK_BYTES` and more afresh, as glibc does by default. A heap that never
+    shrinks keeps every page it ever handed out, and a large temporary buffer does not always
+    land where the last one was: with the ``"training"`` settings the N=5 512x640 forward's peak
+    RSS during the runs was 2.05-2.09 GB in 3 of 4 processes, 1.36 GB in the fourth (its 0.74 GB
+    temporary buffer resident twice), with these 1.32-1.39 GB in 7 of 7 (threshold 64 or 256
+    MiB), as with glibc's defaults, at the speed of either (2026-12-24 13:23-14:18 UTC, AMD EPYC
+    Zen 3: 11.4-12.6 s against 11.4-12.7 s; 74,000-186,000 faults and 0.3-0.5 s of system time
+    per run); an ``eval.py`` run of 7 such depth maps peaked at 1.93 against 2.59 GB in 126
+    against 125 s. Training keeps every block in the heap: mapped afresh,
+    the 128x160 train step's temporary buffer took 125,000 faults per step (2.56 / 2.55 s
+    against 2.35 / 2.31 s), and the step's peak did not grow (1.86 GB against 1.81 / 1.82 GB).
 
     Returns whether the settings were applied. Does nothing, returning False, when ``enabled`` is
     False, ``$CTMVS_JAX_CPU_MALLOC`` is ``0``/``false``/``no``/``off``, the C library is not
     glibc, JAX is going to run on an accelerator (``$JAX_PLATFORMS``, or an installed GPU/TPU
     plugin), or JAX's backends already started in this process (their threads already have
     their arenas: call it before the first JAX computation).
+
+    Raises:
+      ValueError: ``workload`` is not a key of :data:`CPU_MALLOC_SETTINGS`.
     """
+    if workload not in CPU_MALLOC_SETTINGS:
+        raise ValueError(f"set_cpu_malloc: workload {workload!r}: expected one of "
+                         f"{sorted(CPU_MALLOC_SETTINGS)}")
     if (not enabled or _switched_off(CPU_MALLOC_SWITCH_ENV) or _accelerator_expected()
             or _backends_started()):
         return False
@@ -124,17 +157,17 @@ def set_cpu_malloc(enabled: bool = True) -> bool:
     except (OSError, AttributeError):
         return False
     mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
-    return all(mallopt(parameter, value) == 1 for parameter, value in CPU_MALLOC_SETTINGS)
+    return all(mallopt(parameter, value) == 1 for parameter, value in CPU_MALLOC_SETTINGS[workload])
 
 
-def prepare_cpu_process() -> dict[str, bool]:
-    """:func:`set_cpu_xla_flags` and :func:`set_cpu_malloc`: what the CLIs and the benchmarks
-    call before JAX's first computation (the notebook calls the first only). Each can be
-    switched off by its environment variable; neither does anything once JAX's backends
-    started.
+def prepare_cpu_process(workload: str = "training") -> dict[str, bool]:
+    """:func:`set_cpu_xla_flags` and :func:`set_cpu_malloc` (for ``workload``: ``"training"`` or
+    ``"inference"``): what the CLIs and the benchmarks call before JAX's first computation (the
+    notebook calls the first only). Each can be switched off by its environment variable;
+    neither does anything once JAX's backends started.
 
     Returns ``{"xla_flags": ..., "malloc": ...}``, what each of the two returned."""
-    return {"xla_flags": set_cpu_xla_flags(), "malloc": set_cpu_malloc()}
+    return {"xla_flags": set_cpu_xla_flags(), "malloc": set_cpu_malloc(workload=workload)}
 
 
 def enable_compilation_cache(directory: str | os.PathLike | None = None, enabled: bool = True,

@@ -139,12 +139,15 @@ def test_recalibrate_checkpoint_refuses_more_batches_than_the_data_has(tmp_path)
     assert not out.exists()
 
 
-def test_the_cli_reports_bad_input_in_one_line(capsys, tmp_path):
+def test_the_cli_reports_bad_input_in_one_line(capsys, tmp_path, monkeypatch):
+    from ctmvs_jax import compilation
     from ctmvs_jax.cli.recalibrate import main
 
+    workloads = []  # the allocator settings it asks for: forwards only, as eval.py
+    monkeypatch.setattr(compilation, "prepare_cpu_process", workloads.append)
     out = tmp_path / "recalibrated.npz"
     assert main([str(tmp_path / "gone.npz"), "--out", str(out)]) == 2
-    assert "checkpoint not found" in capsys.readouterr().err
+    assert "checkpoint not found" in capsys.readouterr().err and workloads == ["inference"]
     assert main(["ctmvs_jax/assets/ctmvsnet_synthetic.npz", "--out", str(out), "--batches",
                  "0"]) == 2
     assert "num_batches must be >= 1, got 0" in capsys.readouterr().err

@@ -90,12 +90,12 @@ def test_cpu_xla_flags_take_effect_in_a_fresh_process():
     assert _fresh_python(script).splitlines()[-1] == "False"
 
 
-MALLOC_FAULTS_SCRIPT = """
+MALLOC_FAULTS_TEMPLATE = """
 import ctypes, resource
 libc = ctypes.CDLL(None)
 libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, (ctypes.c_size_t,)
 libc.free.argtypes = (ctypes.c_void_p,)
-SIZE = 64 << 20  # a large buffer, as XLA:CPU allocates for every execution
+SIZE = {size}  # a large buffer, as XLA:CPU allocates for every execution
 
 def allocate_touch_free():
     block = libc.malloc(SIZE)
@@ -107,6 +107,7 @@ before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 allocate_touch_free()
 print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 """
+MALLOC_FAULTS_SCRIPT = MALLOC_FAULTS_TEMPLATE.format(size=64 << 20)
 
 
 def test_cpu_malloc_reuses_freed_pages_in_a_fresh_process():
@@ -128,6 +129,34 @@ def test_cpu_malloc_reuses_freed_pages_in_a_fresh_process():
     """)
     tuned_faults = int(_fresh_python(script + MALLOC_FAULTS_SCRIPT).splitlines()[-1])
     assert tuned_faults * 10 < default_faults, (tuned_faults, default_faults)
+
+
+def test_cpu_malloc_for_inference_maps_only_the_largest_blocks_afresh():
+    """Under ``workload="inference"`` a block of ``LARGE_BLOCK_BYTES`` or more is mapped afresh at
+    each allocation, as with glibc's defaults (so that a heap that never shrinks cannot keep a
+    large program's temporary buffer resident twice); a smaller one that glibc's defaults would
+    map afresh too (above its 32 MiB limit) reuses the last one's pages."""
+    large, smaller = compilation.LARGE_BLOCK_BYTES * 3 // 2, compilation.LARGE_BLOCK_BYTES * 3 // 4
+    assert smaller > 32 << 20
+    setup = textwrap.dedent("""
+        from ctmvs_jax import compilation
+        assert compilation.set_cpu_malloc(workload="inference")
+    """)
+
+    def faults(size, prefix=""):  # page faults of the second allocation in a fresh process
+        return int(_fresh_python(prefix + MALLOC_FAULTS_TEMPLATE.format(size=size)).split()[-1])
+
+    default_smaller, tuned_smaller = faults(smaller), faults(smaller, setup)
+    tuned_large = faults(large, setup)
+    assert default_smaller >= smaller >> 21  # a fault per page (per huge page at the least)
+    assert tuned_smaller * 10 < default_smaller, (tuned_smaller, default_smaller)
+    assert tuned_large >= large >> 21
+    assert tuned_smaller * 10 < tuned_large, (tuned_smaller, tuned_large)
+
+
+def test_cpu_malloc_names_an_unknown_workload():
+    with pytest.raises(ValueError, match="workload 'serving'.*'inference', 'training'"):
+        compilation.set_cpu_malloc(workload="serving")
 
 
 def test_cpu_malloc_after_backends_started_changes_nothing(monkeypatch):

@@ -176,9 +176,14 @@ def test_skip_inference_keeps_the_provenance_and_refuses_mixed_sets(run, data_ro
     assert "pass one of the two" in capsys.readouterr().err
 
 
-def test_cli_errors_name_the_missing_path(data_root, tmp_path, capsys):
+def test_cli_errors_name_the_missing_path(data_root, tmp_path, capsys, monkeypatch):
+    from ctmvs_jax import compilation
+
+    workloads = []  # the allocator settings eval.py asks for (before the data are checked)
+    monkeypatch.setattr(compilation, "prepare_cpu_process", workloads.append)
     missing = tmp_path / "no_such_data"
     assert cli.main(["--data", str(missing), "--out", str(tmp_path / "o")]) == 2
+    assert workloads == ["inference"]
     assert f"data folder not found: {missing}" in capsys.readouterr().err
     ckpt = tmp_path / "missing.ckpt"
     assert cli.main(["--preset", "synthetic", "--data", str(data_root), "--checkpoint", str(ckpt),

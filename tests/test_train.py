@@ -552,14 +552,16 @@ def test_sigterm_saves_the_current_step_and_the_run_resumes_exactly(resume_runs,
 
 
 def test_the_cli_reports_a_stop_in_one_line(monkeypatch, capsys, tmp_path):
-    from ctmvs_jax import training
+    from ctmvs_jax import compilation, training
     from ctmvs_jax.cli import train as train_cli
 
     monkeypatch.setattr(training, "setup_training", lambda config: None)
     monkeypatch.setattr(training, "train_and_evaluate", lambda *a, **k: {
         "interrupted": signal.SIGTERM, "iteration": 7})
+    workloads = []  # the allocator settings train.py asks for
+    monkeypatch.setattr(compilation, "prepare_cpu_process", workloads.append)
     code = train_cli.main(["--preset", "synthetic", "--workdir", str(tmp_path), "--no-progress"])
-    assert code == 128 + signal.SIGTERM
+    assert code == 128 + signal.SIGTERM and workloads == ["training"]
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1] == (f"train.py: stopped by SIGTERM at iteration 7; checkpoint saved in "
                        f"{tmp_path / 'checkpoints'}; continue with --resume")

@@ -35,13 +35,13 @@ def add_cache_arguments(parser: argparse.ArgumentParser) -> None:
                         help="compile afresh (also: CTMVS_JAX_COMPILATION_CACHE=0)")
 
 
-def apply_cache_arguments(args: argparse.Namespace) -> None:
+def apply_cache_arguments(args: argparse.Namespace, workload: str = "training") -> None:
     """Turn the cache on (or off) as the flags say, before anything compiles; and XLA:CPU's flags
-    and glibc's allocator settings (:func:`ctmvs_jax.compilation.prepare_cpu_process`), where
-    JAX has not started yet."""
+    and glibc's allocator settings for ``workload`` (``"training"`` or ``"inference"``,
+    :func:`ctmvs_jax.compilation.prepare_cpu_process`), where JAX has not started yet."""
     from ctmvs_jax.compilation import enable_compilation_cache, prepare_cpu_process
 
-    prepare_cpu_process()
+    prepare_cpu_process(workload)
     enable_compilation_cache(args.compilation_cache, enabled=not args.no_compilation_cache)
 
 

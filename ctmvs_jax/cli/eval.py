@@ -269,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in ("ctmvs_jax", "eval"):
         logging.getLogger(name).setLevel(logging.INFO)
     try:
-        apply_cache_arguments(args)
+        apply_cache_arguments(args, workload="inference")
         if args.demo:
             _check_scans(args)
             summary = run_demo(args.out or Path("outputs/demo"), args.checkpoint,

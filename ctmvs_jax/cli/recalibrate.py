@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         config = apply_overrides(get_preset(args.preset), args.overrides)
-        apply_cache_arguments(args)
+        apply_cache_arguments(args, workload="inference")
         from ctmvs_jax.training.batch_norm import recalibrate_checkpoint
 
         info = recalibrate_checkpoint(args.checkpoint, args.out, config, args.batches,
