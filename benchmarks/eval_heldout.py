@@ -14,7 +14,10 @@ overrides the demo config for both clouds, e.g. ``--set fusion.thres_view=4``: t
 cloud goes through the same fusion, so the ratio compares like with like (the README's fusion
 thresholds table). A ``model.*`` override changes the network for the model's cloud only, e.g.
 ``--set model.depth_interval_ratios=4,2,0.5`` (stage 2's planes twice as far apart: it reaches
-twice as far from stage 1's depth).
+twice as far from stage 1's depth). ``--eval-size HxW`` evaluates scenes rendered at ``--size``
+through the loader's resize bound (``data.max_h`` / ``data.max_w``, as ``eval.py --set
+data.max_h=.. data.max_w=..`` does), e.g. DTU-size renderings at the checkpoint's scale
+(the README's "Image size" paragraph); the GT-depth cloud stays at ``--size``.
 """
 
 from __future__ import annotations
@@ -30,6 +33,8 @@ def main(argv=None) -> int:
     parser.add_argument("--seeds", default="11,12,13,14,15,16")
     parser.add_argument("--views", default="3,5")
     parser.add_argument("--size", default="128x160", metavar="HxW")
+    parser.add_argument("--eval-size", default=None, metavar="HxW",
+                        help="resize bound for the network's input (default: --size)")
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="SECTION.FIELD=VALUE",
@@ -46,6 +51,8 @@ def main(argv=None) -> int:
     from ctmvs_jax.predictor import Predictor
 
     height, width = (int(x) for x in args.size.split("x"))
+    eval_height, eval_width = (int(x) for x in (args.eval_size or args.size).split("x"))
+    at = "" if args.eval_size in (None, args.size) else f"_at{args.eval_size}"
     # The view count changes the data, not the network; ``model.*`` overrides (e.g. the
     # hypotheses per stage) change the network that reads the checkpoint.
     model = apply_overrides(get_preset("synthetic"), args.overrides).model
@@ -59,15 +66,16 @@ def main(argv=None) -> int:
         suffix = "".join(f"_{o}" for o in args.overrides)  # one output folder per setting
         gt = demo.gt_depth_cloud(root, scan, fusion, scene_dir / f"gt_depth{suffix}")
         for views in (int(v) for v in args.views.split(",")):
-            config = demo.demo_config(root, height, width,
+            config = demo.demo_config(root, eval_height, eval_width,
                                       [*args.overrides, f"eval.num_views={views}"])
             summary = run_evaluation(
-                config, scene_dir / f"views{views}{suffix}", variables=None, predictor=predictor,
+                config, scene_dir / f"views{views}{suffix}{at}", variables=None, predictor=predictor,
                 fusion_config=config.fusion, scans=[scan], progress=False, overwrite=True)
             record = summary["per_scan"][scan]
             overall, gt_overall = record["metrics"]["overall"], gt["metrics"]["overall"]
             print(json.dumps({
-                "seed": seed, "size": args.size, "views": views, "checkpoint": args.checkpoint,
+                "seed": seed, "size": args.size, "eval_size": f"{eval_height}x{eval_width}",
+                "views": views, "checkpoint": args.checkpoint,
                 "overrides": args.overrides,
                 "within_4mm": record["depth_metrics"]["within_4"],
                 "abs_err_mm": record["depth_metrics"]["abs_err"],

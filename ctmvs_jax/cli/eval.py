@@ -106,7 +106,8 @@ def build_parser(preset: str = DEFAULT_PRESET) -> argparse.ArgumentParser:
     p.add_argument("--no-compare", action="store_true",
                    help="--demo: skip the untrained comparison run")
     p.add_argument("--demo-size", default="128x160", metavar="HxW",
-                   help="--demo: the generated scene's image size (default 128x160; e.g. 256x320)")
+                   help="--demo: the generated scene's image size (default 128x160; the shipped "
+                        "weights hold up to 512x640, see the README's \"Image size\")")
     add_cache_arguments(p)
     return p
 
