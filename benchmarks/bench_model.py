@@ -13,8 +13,8 @@ the peak RSS during the timed runs, i.e. everything resident but not the compile
 memory, which ``process_peak_rss_gb`` includes; ``peak_bytes_in_use`` on accelerators). Times are after compilation, median of
 ``--repeats`` runs (default 3); ``minor_page_faults_per_run`` and ``system_s_per_run`` are the
 kernel's share of the timed runs (``getrusage``), ``cpu_malloc`` whether glibc's allocator
-settings were applied (``eval.py``'s, ``workload="inference"``, for a forward; ``train.py``'s
-for the train step: :func:`ctmvs_jax.compilation.set_cpu_malloc`). Usage::
+settings were applied (a forward keeps glibc's defaults, as ``eval.py``: False; the train step
+gets ``train.py``'s: :func:`ctmvs_jax.compilation.set_cpu_malloc`). Usage::
 
     python benchmarks/bench_model.py                  # all configurations
     python benchmarks/bench_model.py --only forward-3-128-160

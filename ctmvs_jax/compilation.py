@@ -36,22 +36,14 @@ window, see the README): forward N=5 512x640 26.8 -> 19.0 s and peak RSS 1.59 ->
 
 CPU_MALLOC_SWITCH_ENV = "CTMVS_JAX_CPU_MALLOC"  # "0", "false", "no" or "off" leaves malloc as is
 # glibc's mallopt() parameters (<malloc.h>) and the values set_cpu_malloc gives them.
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -3, -4, -8
-LARGE_BLOCK_BYTES = 256 << 20
-"""Under ``workload="inference"``, blocks of at least this size are mapped afresh and returned
-at ``free`` (as glibc does by default). XLA:CPU gives a program one temporary buffer
-(``memory_analysis().temp_size_in_bytes``); for the default model's forward it is 0.085 GB at
-N=3 128x160 and 0.20 GB at N=5 256x320 (kept in the heap: mapped afresh at a 64 MiB threshold,
-the 128x160 forward took 0.72 s against 0.64 s), 0.74 GB at 512x640 and 2.23 GB at 864x1152
-(mapped)."""
+_M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8
 CPU_MALLOC_SETTINGS = {
     "training": ((_M_ARENA_MAX, 1), (_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, 2**31 - 1)),
-    "inference": ((_M_ARENA_MAX, 1), (_M_MMAP_THRESHOLD, LARGE_BLOCK_BYTES),
-                  (_M_TRIM_THRESHOLD, 2**31 - 1)),
+    "inference": (),
 }
-"""Per workload: one arena for all threads and no trimming of the heap's top; for
-``"training"`` no ``mmap`` at all, for ``"inference"`` ``mmap`` only for blocks of at least
-:data:`LARGE_BLOCK_BYTES`."""
+"""Per workload: for ``"training"`` one arena for all threads, no ``mmap`` and no trimming of the
+heap's top (a step reuses the pages of the step before); for ``"inference"`` nothing, glibc's
+defaults (measured faster at every forward size, see :func:`set_cpu_malloc`)."""
 ACCELERATOR_PLUGINS = ("jax_plugins", "libtpu")  # JAX's GPU plugins live in ``jax_plugins``
 
 
@@ -122,22 +114,25 @@ def set_cpu_malloc(enabled: bool = True, workload: str = "training") -> bool:
     it) and not in the test suite or the notebook, which mostly compile (README, "glibc's
     allocator").
 
-    ``workload="inference"`` (``eval.py``, the demo, ``recalibrate``) maps blocks of
-    :data:`LARGE_BLOCK_BYTES` and more afresh, as glibc does by default. A heap that never
-    shrinks keeps every page it ever handed out, and a large temporary buffer does not always
-    land where the last one was: with the ``"training"`` settings the N=5 512x640 forward's peak
-    RSS during the runs was 2.05-2.09 GB in 3 of 4 processes, 1.36 GB in the fourth (its 0.74 GB
-    temporary buffer resident twice), with these 1.32-1.39 GB in 7 of 7 (threshold 64 or 256
-    MiB), as with glibc's defaults, at the speed of either (2026-12-24 13:23-14:18 UTC, AMD EPYC
-    Zen 3: 11.4-12.6 s against 11.4-12.7 s; 74,000-186,000 faults and 0.3-0.5 s of system time
-    per run); an ``eval.py`` run of 7 such depth maps peaked at 1.93 against 2.59 GB in 126
-    against 125 s. Training keeps every block in the heap: mapped afresh,
-    the 128x160 train step's temporary buffer took 125,000 faults per step (2.56 / 2.55 s
-    against 2.35 / 2.31 s), and the step's peak did not grow (1.86 GB against 1.81 / 1.82 GB).
+    ``workload="inference"`` (``eval.py``, the demo, ``recalibrate``) keeps glibc's defaults.
+    A heap that never shrinks keeps every page it ever handed out, and a forward's large
+    temporary buffer (``memory_analysis().temp_size_in_bytes``: 0.74 GB at N=5 512x640) does
+    not always land where the last one was: with the training settings two of them stayed
+    resident (2.05-2.09 GB during the runs in 3 of 4 processes against 1.33-1.36 GB). Mapping
+    only blocks of 256 MiB and more afresh did not cure it: glibc serves a block from the heap's
+    top when the top has room, so over 6 runs the resident set grew to 2.1-2.2 GB in 4 of 4
+    processes (2026-12-24). Trimming the top at 256 MiB kept it down but was slower, and glibc's
+    defaults were the fastest at every size, with the fastest compilation, interleaved, one
+    process per setting (2026-12-24 16:53-17:14 UTC, AMD EPYC Zen 3, 2 cores), median seconds
+    per forward (defaults / training settings but ``mmap`` from 256 MiB / that and trimming at
+    256 MiB): N=3 128x160 0.38 / 0.50 / 0.42 and 0.38 / 0.43 / 0.46 (20 runs each); N=5 256x320
+    1.85 / 2.01 / 2.02 and 2.00 / 2.42 / 2.28 (8 runs); N=5 512x640 9.25 / 9.52 / 10.51 (6
+    runs; 7.5 / 8.4-9.5 / 8.4-10.2 s in an earlier pair), at 24,000, 48,000 and 186,000 page
+    faults per run, compile 11-18 against 12-25 s.
 
-    Returns whether the settings were applied. Does nothing, returning False, when ``enabled`` is
-    False, ``$CTMVS_JAX_CPU_MALLOC`` is ``0``/``false``/``no``/``off``, the C library is not
-    glibc, JAX is going to run on an accelerator (``$JAX_PLATFORMS``, or an installed GPU/TPU
+    Returns whether settings were applied. Does nothing, returning False, when the workload
+    has none (``"inference"``), ``enabled`` is False, ``$CTMVS_JAX_CPU_MALLOC`` is
+    ``0``/``false``/``no``/``off``, the C library is not glibc, JAX is going to run on an accelerator (``$JAX_PLATFORMS``, or an installed GPU/TPU
     plugin), or JAX's backends already started in this process (their threads already have
     their arenas: call it before the first JAX computation).
 
@@ -157,7 +152,8 @@ def set_cpu_malloc(enabled: bool = True, workload: str = "training") -> bool:
     except (OSError, AttributeError):
         return False
     mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
-    return all(mallopt(parameter, value) == 1 for parameter, value in CPU_MALLOC_SETTINGS[workload])
+    settings = CPU_MALLOC_SETTINGS[workload]
+    return bool(settings) and all(mallopt(parameter, value) == 1 for parameter, value in settings)
 
 
 def prepare_cpu_process(workload: str = "training") -> dict[str, bool]:

@@ -131,27 +131,23 @@ def test_cpu_malloc_reuses_freed_pages_in_a_fresh_process():
     assert tuned_faults * 10 < default_faults, (tuned_faults, default_faults)
 
 
-def test_cpu_malloc_for_inference_maps_only_the_largest_blocks_afresh():
-    """Under ``workload="inference"`` a block of ``LARGE_BLOCK_BYTES`` or more is mapped afresh at
-    each allocation, as with glibc's defaults (so that a heap that never shrinks cannot keep a
-    large program's temporary buffer resident twice); a smaller one that glibc's defaults would
-    map afresh too (above its 32 MiB limit) reuses the last one's pages."""
-    large, smaller = compilation.LARGE_BLOCK_BYTES * 3 // 2, compilation.LARGE_BLOCK_BYTES * 3 // 4
-    assert smaller > 32 << 20
-    setup = textwrap.dedent("""
-        from ctmvs_jax import compilation
-        assert compilation.set_cpu_malloc(workload="inference")
-    """)
+def test_cpu_malloc_for_inference_keeps_glibcs_defaults():
+    """Under ``workload="inference"`` nothing is set (it returns False): a large block (above
+    glibc's 32 MiB limit for keeping blocks in the heap) is mapped afresh at each allocation, so
+    no never-shrinking heap can keep a forward's temporary buffer resident twice; under
+    ``"training"`` the same block reuses the last one's pages."""
+    size = 48 << 20
 
-    def faults(size, prefix=""):  # page faults of the second allocation in a fresh process
-        return int(_fresh_python(prefix + MALLOC_FAULTS_TEMPLATE.format(size=size)).split()[-1])
+    def faults(workload):  # page faults of the second allocation in a fresh process
+        setup = textwrap.dedent(f"""
+            from ctmvs_jax import compilation
+            assert compilation.set_cpu_malloc(workload={workload!r}) == ({workload!r} == "training")
+        """)
+        return int(_fresh_python(setup + MALLOC_FAULTS_TEMPLATE.format(size=size)).split()[-1])
 
-    default_smaller, tuned_smaller = faults(smaller), faults(smaller, setup)
-    tuned_large = faults(large, setup)
-    assert default_smaller >= smaller >> 21  # a fault per page (per huge page at the least)
-    assert tuned_smaller * 10 < default_smaller, (tuned_smaller, default_smaller)
-    assert tuned_large >= large >> 21
-    assert tuned_smaller * 10 < tuned_large, (tuned_smaller, tuned_large)
+    inference_faults, training_faults = faults("inference"), faults("training")
+    assert inference_faults >= size >> 21  # a fault per page (per huge page at the least)
+    assert training_faults * 10 < inference_faults, (training_faults, inference_faults)
 
 
 def test_cpu_malloc_names_an_unknown_workload():
