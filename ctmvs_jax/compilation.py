@@ -128,7 +128,8 @@ def set_cpu_malloc(enabled: bool = True, workload: str = "training") -> bool:
     256 MiB): N=3 128x160 0.38 / 0.50 / 0.42 and 0.38 / 0.43 / 0.46 (20 runs each); N=5 256x320
     1.85 / 2.01 / 2.02 and 2.00 / 2.42 / 2.28 (8 runs); N=5 512x640 9.25 / 9.52 / 10.51 (6
     runs; 7.5 / 8.4-9.5 / 8.4-10.2 s in an earlier pair), at 24,000, 48,000 and 186,000 page
-    faults per run, compile 11-18 against 12-25 s.
+    faults per run, compile 11-18 against 12-25 s. The whole ``eval.py --demo --demo-size
+    512x640`` process: 157-163 s, peak 2.55-2.58 GB, against 177-179 s, 2.85-2.86 GB (two each).
 
     Returns whether settings were applied. Does nothing, returning False, when the workload
     has none (``"inference"``), ``enabled`` is False, ``$CTMVS_JAX_CPU_MALLOC`` is
