@@ -11,8 +11,12 @@ Prints one JSON object::
                  "second": {...}},
      "train": {...}}
 
-``compile_s``: ``lower + compile``; ``first_result_s``: from the start of the process's work
-(after imports) to the first result on the host; ``process_s``: the whole child process.
+Each process starts as the CLIs do (:func:`ctmvs_jax.compilation.prepare_cpu_process`:
+XLA:CPU's flags, and for ``train`` ``train.py``'s allocator settings; before 2026-12-24 it ran
+without either, and the flags cost compile time: README, "XLA:CPU flags"; switch them off with
+``CTMVS_JAX_CPU_XLA_FLAGS=0`` / ``CTMVS_JAX_CPU_MALLOC=0``). ``compile_s``: ``lower +
+compile``; ``first_result_s``: from the start of the process's work (after imports) to the
+first result on the host; ``process_s``: the whole child process.
 Usage::
 
     python benchmarks/bench_compile.py                      # forward and train
@@ -53,6 +57,9 @@ def train_batch(images, proj, depth_values, batch_size: int = 1):
 def child(program: str, views: int, height: int, width: int, cache: str, ops: str) -> dict:
     """One measured process: enable the cache, build, compile, run once."""
     start = time.perf_counter()
+    from ctmvs_jax.compilation import prepare_cpu_process
+
+    prepare_cpu_process("training" if program == "train" else "inference")  # as the CLIs
     import jax
 
     from bench_common import synthetic_inputs  # benchmarks/ is on sys.path
