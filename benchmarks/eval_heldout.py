@@ -50,9 +50,13 @@ def main(argv=None) -> int:
     from ctmvs_jax.overrides import apply_overrides
     from ctmvs_jax.predictor import Predictor
 
-    height, width = (int(x) for x in args.size.split("x"))
-    eval_height, eval_width = (int(x) for x in (args.eval_size or args.size).split("x"))
-    at = "" if args.eval_size in (None, args.size) else f"_at{args.eval_size}"
+    def height_width(text: str) -> tuple[int, int]:
+        height, width = (int(x) for x in text.lower().split("x"))
+        return height, width
+
+    height, width = height_width(args.size)
+    eval_height, eval_width = height_width(args.eval_size or args.size)
+    at = "" if (eval_height, eval_width) == (height, width) else f"_at{eval_height}x{eval_width}"
     # The view count changes the data, not the network; ``model.*`` overrides (e.g. the
     # hypotheses per stage) change the network that reads the checkpoint.
     model = apply_overrides(get_preset("synthetic"), args.overrides).model
@@ -69,8 +73,8 @@ def main(argv=None) -> int:
             config = demo.demo_config(root, eval_height, eval_width,
                                       [*args.overrides, f"eval.num_views={views}"])
             summary = run_evaluation(
-                config, scene_dir / f"views{views}{suffix}{at}", variables=None, predictor=predictor,
-                fusion_config=config.fusion, scans=[scan], progress=False, overwrite=True)
+                config, scene_dir / f"views{views}{suffix}{at}", variables=None,
+                predictor=predictor, fusion_config=config.fusion, scans=[scan], progress=False, overwrite=True)
             record = summary["per_scan"][scan]
             overall, gt_overall = record["metrics"]["overall"], gt["metrics"]["overall"]
             print(json.dumps({

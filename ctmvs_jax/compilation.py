@@ -133,9 +133,10 @@ def set_cpu_malloc(enabled: bool = True, workload: str = "training") -> bool:
 
     Returns whether settings were applied. Does nothing, returning False, when the workload
     has none (``"inference"``), ``enabled`` is False, ``$CTMVS_JAX_CPU_MALLOC`` is
-    ``0``/``false``/``no``/``off``, the C library is not glibc, JAX is going to run on an accelerator (``$JAX_PLATFORMS``, or an installed GPU/TPU
-    plugin), or JAX's backends already started in this process (their threads already have
-    their arenas: call it before the first JAX computation).
+    ``0``/``false``/``no``/``off``, the C library is not glibc, JAX is going to run on an
+    accelerator (``$JAX_PLATFORMS``, or an installed GPU/TPU plugin), or JAX's backends already
+    started in this process (their threads already have their arenas: call it before the first
+    JAX computation).
 
     Raises:
       ValueError: ``workload`` is not a key of :data:`CPU_MALLOC_SETTINGS`.
@@ -143,8 +144,9 @@ def set_cpu_malloc(enabled: bool = True, workload: str = "training") -> bool:
     if workload not in CPU_MALLOC_SETTINGS:
         raise ValueError(f"set_cpu_malloc: workload {workload!r}: expected one of "
                          f"{sorted(CPU_MALLOC_SETTINGS)}")
-    if (not enabled or _switched_off(CPU_MALLOC_SWITCH_ENV) or _accelerator_expected()
-            or _backends_started()):
+    settings = CPU_MALLOC_SETTINGS[workload]
+    if (not settings or not enabled or _switched_off(CPU_MALLOC_SWITCH_ENV)
+            or _accelerator_expected() or _backends_started()):
         return False
     try:
         libc = ctypes.CDLL(None)
@@ -153,8 +155,7 @@ def set_cpu_malloc(enabled: bool = True, workload: str = "training") -> bool:
     except (OSError, AttributeError):
         return False
     mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
-    settings = CPU_MALLOC_SETTINGS[workload]
-    return bool(settings) and all(mallopt(parameter, value) == 1 for parameter, value in settings)
+    return all(mallopt(parameter, value) == 1 for parameter, value in settings)
 
 
 def prepare_cpu_process(workload: str = "training") -> dict[str, bool]:
