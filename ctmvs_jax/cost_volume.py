@@ -118,7 +118,7 @@ def build_cost_volume(module_name: str, ref_features, src_features, ref_proj, sr
     scanned = nn.scan(SourceViewCost,
                       variable_broadcast="params" if train else ["params", "batch_stats"],
                       variable_carry="batch_stats" if train else (),
-                      split_rngs={"params": False},
+                      split_rngs={"params": False}, check_constancy_invariants=False,  # model.py
                       in_axes=(0, 0, nn.broadcast, nn.broadcast, nn.broadcast))
     step = scanned(train, bn_decay, bn_eps, axis_name, dtype, remat and train, ops=ops,
                    name=module_name)

@@ -114,9 +114,14 @@ class CTMVSNet(nn.Module):
                 view_major.reshape(views * batch, height, width, 3), train, views)
             pyramid = [f.reshape(views, batch, *f.shape[1:]) for f in pyramid]
         else:
-            # Inference: one view at a time, so memory does not grow with N.
+            # Inference: one view at a time, so memory does not grow with N. Flax's default
+            # (check_constancy_invariants=True) traces the scan body once more, to check that
+            # the broadcast variables do not depend on the loop (nothing here writes them): the
+            # same program, traced in half the time (docs/performance.md, "Persistent
+            # compilation cache"). cost_volume.build_cost_volume's scan does the same.
             per_view = nn.scan(FeatureNet, variable_broadcast=["params", "batch_stats"],
-                               split_rngs={"params": False}, methods=["view_step"])
+                               split_rngs={"params": False}, methods=["view_step"],
+                               check_constancy_invariants=False)
             _, pyramid = per_view(cfg.feature_base_channels, name="feature",
                                   **{**bn, "dtype": part["features"]}).view_step(
                 None, view_major)

@@ -98,6 +98,37 @@ def test_inference_features_per_view_equal_grouped_call(small):
                                    atol=1e-5)
 
 
+
+@pytest.mark.parametrize("train", [False, True])
+def test_scanned_modules_are_traced_once(small, train):
+    """The scans over views (FeatureNet in inference, each stage's source-view cost) trace their
+    body once: Flax's default ``check_constancy_invariants=True`` traced it a second time,
+    which was half of a warm start's time (docs/performance.md, "Persistent compilation
+    cache")."""
+    from flax import linen as nn
+
+    from ctmvs_jax.cost_volume import SourceViewCost
+    from ctmvs_jax.feature_net import FeatureNet
+
+    model, _, variables = small
+    calls = {}
+
+    def count(next_fun, args, kwargs, context):
+        if context.method_name == "__call__" and isinstance(context.module,
+                                                            (FeatureNet, SourceViewCost)):
+            key = (type(context.module).__name__, tuple(context.module.path))
+            calls[key] = calls.get(key, 0) + 1
+        return next_fun(*args, **kwargs)
+
+    def forward(variables, images, proj, dv):
+        with nn.intercept_methods(count):
+            return model.apply(variables, images, proj, dv, train=train, mutable=["batch_stats"])
+
+    jax.eval_shape(forward, variables, *_inputs(1, 3, 32, 64))  # abstract: nothing compiles
+    assert sum(name == "SourceViewCost" for name, _ in calls) == 3  # one per stage
+    assert sum(name == "FeatureNet" for name, _ in calls) == 1
+    assert set(calls.values()) == {1}, calls
+
 def test_bad_sizes_raise_with_nearest_valid_size():
     with pytest.raises(ValueError, match=r"multiples of 32.*nearest valid size 64x96"):
         check_image_size(60, 100)
