@@ -2,8 +2,8 @@
 CLIs, the demo, the benchmarks and the notebook.
 
 On 2 CPU cores, with the flags and allocator settings below, a forward (N=3, 128x160) compiles
-in 10-16 s and a train step in 90-120 s (AMD EPYC Zen 3 and Zen 5, 2026-12-24; 9 s and 44-51 s
-on a Zen 4 machine without them); with the cache warm a second process loads the compiled
+in 10-16 s and a train step in 77-120 s (AMD EPYC Zen 3 and Zen 5, 2026-12-24/25; 9 s and 44-51
+s on a Zen 4 machine without them); with the cache warm a second process loads the compiled
 executables from disk instead (README and ``docs/performance.md``, "Persistent compilation
 cache"; ``benchmarks/bench_compile.py`` measures the first-run / second-run times).
 
