@@ -117,8 +117,8 @@ class CTMVSNet(nn.Module):
             # Inference: one view at a time, so memory does not grow with N. Flax's default
             # (check_constancy_invariants=True) traces the scan body once more, to check that
             # the broadcast variables do not depend on the loop (nothing here writes them): the
-            # same program, traced in half the time (docs/performance.md, "Persistent
-            # compilation cache"). cost_volume.build_cost_volume's scan does the same.
+            # same program, the forward traced in about half the time (docs/performance.md,
+            # "Persistent compilation cache"). cost_volume.build_cost_volume's scan does too.
             per_view = nn.scan(FeatureNet, variable_broadcast=["params", "batch_stats"],
                                split_rngs={"params": False}, methods=["view_step"],
                                check_constancy_invariants=False)

@@ -1,4 +1,5 @@
-"""The cascade end to end: shapes for several N/H/W, size errors, bfloat16 compute.
+"""The cascade end to end: shapes for several N/H/W, size errors, bfloat16 compute, each scan
+over views traced once.
 
 Gradients through the whole model are tested where a train step is compiled anyway (each
 compile of the whole model's gradient costs minutes of the suite): that every parameter but
@@ -98,12 +99,11 @@ def test_inference_features_per_view_equal_grouped_call(small):
                                    atol=1e-5)
 
 
-
 @pytest.mark.parametrize("train", [False, True])
 def test_scanned_modules_are_traced_once(small, train):
     """The scans over views (FeatureNet in inference, each stage's source-view cost) trace their
-    body once: Flax's default ``check_constancy_invariants=True`` traced it a second time,
-    which was half of a warm start's time (docs/performance.md, "Persistent compilation
+    body once: Flax's default ``check_constancy_invariants=True`` traced it a second time
+    (tracing was half of a warm start's time; docs/performance.md, "Persistent compilation
     cache")."""
     from flax import linen as nn
 
@@ -128,6 +128,7 @@ def test_scanned_modules_are_traced_once(small, train):
     assert sum(name == "SourceViewCost" for name, _ in calls) == 3  # one per stage
     assert sum(name == "FeatureNet" for name, _ in calls) == 1
     assert set(calls.values()) == {1}, calls
+
 
 def test_bad_sizes_raise_with_nearest_valid_size():
     with pytest.raises(ValueError, match=r"multiples of 32.*nearest valid size 64x96"):
