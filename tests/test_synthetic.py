@@ -5,12 +5,12 @@ import dataclasses
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import trimesh
 
+from conftest import REPO_ROOT
 from ctmvs_jax.data import cameras as cam
 from ctmvs_jax.data import io, layouts, samples, synthetic
 from ctmvs_jax.data.render import (BOX, CYLINDER, ELLIPSOID, SUPERSAMPLE, render_view,
@@ -266,5 +266,5 @@ def test_command_line_writes_a_data_set(tmp_path, capsys):
     # The module entry point resolves its imports (no circular import under -m).
     help_text = subprocess.run([sys.executable, "-m", "ctmvs_jax.data.synthetic", "--help"],
                                capture_output=True, text=True, check=True,
-                               cwd=Path(__file__).resolve().parents[1]).stdout
+                               cwd=REPO_ROOT).stdout
     assert "--layout" in help_text and "dtu_train" in help_text
