@@ -25,7 +25,7 @@ and stop when ``--budget-s`` (default 450 s, to stay under 8 minutes on one H100
 rest are listed under ``skipped``. ``--quick``: tiny sizes, for a CPU smoke run. Usage::
 
     python benchmarks/device_check.py            # on the accelerator
-    python benchmarks/device_check.py --quick    # CPU smoke run (about a few minutes)
+    python benchmarks/device_check.py --quick    # CPU smoke run (7.5 min on 2 cores, budget-bound)
 """
 
 from __future__ import annotations
@@ -189,7 +189,7 @@ def child_equality(spec: dict) -> dict:
     return result
 
 
-def _spawn(spec: dict, timeout: float) -> dict:
+def spawn_child(spec: dict, timeout: float) -> dict:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
         [HERE, os.path.dirname(HERE), os.environ.get("PYTHONPATH", "")])}
     try:
@@ -243,7 +243,7 @@ def main(argv=None) -> int:
               "device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
               "auto_ops": vars(resolve_ops("auto"))}
     left = lambda: args.budget_s - (time.perf_counter() - start)
-    result["equality"] = _spawn({"kind": "equality", **sizes["equality"]}, max(left(), 1))
+    result["equality"] = spawn_child({"kind": "equality", **sizes["equality"]}, max(left(), 1))
     print(json.dumps({"equality": result["equality"]}), file=sys.stderr, flush=True)
     result["runs"], result["skipped"] = [], []
     for run in plan(sizes, args.repeats):
@@ -255,7 +255,7 @@ def main(argv=None) -> int:
                 break
             spec = {k: v for k, v in run.items() if k != "sizes"}
             spec.update(views=views, height=height, width=width)
-            measured = _spawn(spec, min(left(), 240))
+            measured = spawn_child(spec, min(left(), 240))
             entry = {**spec, **measured}
             if (views, height, width) != tuple(first_size):
                 entry["fallback_from"] = list(first_size)
