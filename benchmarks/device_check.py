@@ -190,6 +190,9 @@ def child_equality(spec: dict) -> dict:
 
 
 def spawn_child(spec: dict, timeout: float) -> dict:
+    """Run one ``spec`` (:func:`child_run` / :func:`child_equality`) in a fresh Python process,
+    stopped after ``timeout`` seconds: its last JSON line, or ``{"error": ...}`` with ``"out of
+    memory"``, ``"timed out after N s"`` or the tail of its stderr."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
         [HERE, os.path.dirname(HERE), os.environ.get("PYTHONPATH", "")])}
     try:
