@@ -12,9 +12,10 @@ Prints one JSON object::
      "train": {...}}
 
 Each process starts as the CLIs do (:func:`ctmvs_jax.compilation.prepare_cpu_process`:
-XLA:CPU's flags, and for ``train`` ``train.py``'s allocator settings; before 2026-12-24 it ran
-without either, and the flags cost compile time: docs/performance.md, "XLA:CPU flags"; switch
-them off with ``CTMVS_JAX_CPU_XLA_FLAGS=0`` / ``CTMVS_JAX_CPU_MALLOC=0``). ``compile_s``: ``lower +
+XLA:CPU's flags, which cost compile time, docs/performance.md, "XLA:CPU flags"; switched off
+with ``CTMVS_JAX_CPU_XLA_FLAGS=0``; glibc's allocator settings only with
+``CTMVS_JAX_CPU_MALLOC=1``, as in the CLIs since 2026-12-25; from 2026-12-24 18:30 UTC until
+then the ``train`` processes ran with them). ``compile_s``: ``lower +
 compile``; ``first_result_s``: from the start of the process's work (after imports) to the
 first result on the host; ``process_s``: the whole child process.
 Usage::

@@ -13,8 +13,8 @@ the peak RSS during the timed runs, i.e. everything resident but not the compile
 memory, which ``process_peak_rss_gb`` includes; ``peak_bytes_in_use`` on accelerators). Times are after compilation, median of
 ``--repeats`` runs (default 3); ``minor_page_faults_per_run`` and ``system_s_per_run`` are the
 kernel's share of the timed runs (``getrusage``), ``cpu_malloc`` whether glibc's allocator
-settings were applied (a forward keeps glibc's defaults, as ``eval.py``: False; the train step
-gets ``train.py``'s: :func:`ctmvs_jax.compilation.set_cpu_malloc`). Usage::
+settings were applied (:func:`ctmvs_jax.compilation.set_cpu_malloc`: as in the CLIs, only with
+``CTMVS_JAX_CPU_MALLOC=1``, and then the training ones for the train step). Usage::
 
     python benchmarks/bench_model.py                  # all configurations
     python benchmarks/bench_model.py --only forward-3-128-160
@@ -58,8 +58,8 @@ def run_one(name: str, repeats: int, remat: bool, ops: str = "auto") -> dict:
     from ctmvs_jax.compilation import prepare_cpu_process
 
     kind, views, height, width = CONFIGS[name]
-    # as the CLIs: eval.py's allocator settings for a forward, train.py's for a train step
-    # (CTMVS_JAX_CPU_XLA_FLAGS / _CPU_MALLOC=0: off)
+    # as the CLIs (CTMVS_JAX_CPU_XLA_FLAGS=0: no flags; CTMVS_JAX_CPU_MALLOC=1: the allocator
+    # settings, the training ones for a train step)
     prepared = prepare_cpu_process("training" if kind == "train" else "inference")
     import jax
     import numpy as np

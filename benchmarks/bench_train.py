@@ -16,8 +16,10 @@ and batch, but not the compiler's working memory, which ``process_peak_rss_gb`` 
 ``peak_bytes_in_use`` on accelerators. Times are after compilation, median of ``--repeats``
 steps. ``minor_page_faults_per_step`` and ``system_s_per_step`` are the kernel's share of the
 timed steps (``getrusage``), ``cpu_malloc`` whether glibc's allocator settings
-(:func:`ctmvs_jax.compilation.set_cpu_malloc`) were applied: ``CTMVS_JAX_CPU_MALLOC=0`` runs
-without them, for an A/B across processes. ``--loss ce`` drops the FM loss (the
+(:func:`ctmvs_jax.compilation.set_cpu_malloc`) were applied: off as in the CLIs,
+``CTMVS_JAX_CPU_MALLOC=1`` runs with them, for an A/B across processes (the timed steps run in
+a process that loads the step from the cache, where the settings pay; in a process that compiled
+it they do not: docs/performance.md, "glibc's allocator"). ``--loss ce`` drops the FM loss (the
 official timing's loss: CE on the three stages). Usage::
 
     python benchmarks/bench_train.py                    # 3-128-160, 5-512-640 with / without remat
@@ -136,7 +138,7 @@ def run_one(name: str, repeats: int, remat: bool, dtype: str, loss: str, cache: 
             ops: str = "auto") -> dict:
     from ctmvs_jax.compilation import prepare_cpu_process
 
-    prepared = prepare_cpu_process()  # as the CLIs (CTMVS_JAX_CPU_XLA_FLAGS / _CPU_MALLOC=0: off)
+    prepared = prepare_cpu_process()  # as the CLIs (CTMVS_JAX_CPU_XLA_FLAGS=0 / _CPU_MALLOC=1)
     import jax
     import numpy as np
 

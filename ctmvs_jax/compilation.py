@@ -1,9 +1,9 @@
 """JAX's persistent compilation cache, XLA:CPU's flags and glibc's allocator settings, for the
 CLIs, the demo, the benchmarks and the notebook.
 
-On 2 CPU cores, with the flags and allocator settings below, a forward (N=3, 128x160) compiles
-in 10-16 s and a train step in 77-120 s (AMD EPYC Zen 3 and Zen 5, 2026-12-24/25; 9 s and 44-51
-s on a Zen 4 machine without them); with the cache warm a second process loads the compiled
+On 2 CPU cores, with the flags below, a forward (N=3, 128x160) compiles in 10-16 s and a train
+step in 64-70 s (AMD EPYC Zen 5, 2026-12-25; 77-120 s on Zen 3 and Zen 5 with the allocator
+settings the CLIs applied until then; 9 s and 44-51 s on a Zen 4 machine without either); with the cache warm a second process loads the compiled
 executables from disk instead (README and ``docs/performance.md``, "Persistent compilation
 cache"; ``benchmarks/bench_compile.py`` measures the first-run / second-run times).
 
@@ -14,8 +14,9 @@ Call :func:`enable_compilation_cache` once, before the first compilation::
     enable_compilation_cache("/tmp/xla")    # another directory
     enable_compilation_cache(enabled=False) # off (also: CTMVS_JAX_COMPILATION_CACHE=0)
 
-and :func:`set_cpu_xla_flags` before JAX's first computation; the CLIs do both, and
-:func:`prepare_cpu_process` adds :func:`set_cpu_malloc` (for long runs of many executions).
+and :func:`set_cpu_xla_flags` before JAX's first computation; the CLIs do both
+(:func:`prepare_cpu_process`), which applies :func:`set_cpu_malloc` too when
+``$CTMVS_JAX_CPU_MALLOC`` is ``1`` (for a process that loads its train step from a warm cache).
 """
 
 from __future__ import annotations
@@ -37,7 +38,8 @@ window, see ``docs/performance.md``): forward N=5 512x640 26.8 -> 19.0 s and pea
 1.31 GB."""
 
 
-CPU_MALLOC_SWITCH_ENV = "CTMVS_JAX_CPU_MALLOC"  # "0", "false", "no" or "off" leaves malloc as is
+CPU_MALLOC_SWITCH_ENV = "CTMVS_JAX_CPU_MALLOC"  # "1"/"true"/"yes"/"on": prepare_cpu_process applies
+# set_cpu_malloc; "0"/"false"/"no"/"off": set_cpu_malloc does nothing either; unset: only direct calls
 # glibc's mallopt() parameters (<malloc.h>) and the values set_cpu_malloc gives them.
 _M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8
 CPU_MALLOC_SETTINGS = {
@@ -52,6 +54,10 @@ ACCELERATOR_PLUGINS = ("jax_plugins", "libtpu")  # JAX's GPU plugins live in ``j
 
 def _switched_off(variable: str) -> bool:
     return os.environ.get(variable, "1").strip().lower() in ("0", "false", "no", "off")
+
+
+def _switched_on(variable: str) -> bool:
+    return os.environ.get(variable, "0").strip().lower() in ("1", "true", "yes", "on")
 
 
 def _backends_started() -> bool:
@@ -100,22 +106,27 @@ def _accelerator_expected() -> bool:
 
 
 def set_cpu_malloc(enabled: bool = True, workload: str = "training") -> bool:
-    """Let glibc's ``malloc`` keep freed memory for reuse (:data:`CPU_MALLOC_SETTINGS`).
+    """Let glibc's ``malloc`` keep freed memory for reuse (:data:`CPU_MALLOC_SETTINGS`). Opt-in:
+    the CLIs call it only with ``$CTMVS_JAX_CPU_MALLOC=1`` (:func:`prepare_cpu_process`).
 
     XLA:CPU allocates a program's buffers afresh at every execution. With glibc's defaults each
     large one is a fresh ``mmap`` (or a thread arena's heap, unmapped again when it empties), so
     the kernel hands out zeroed pages one fault at a time on first touch, at every step: a
-    128x160 train step (N=3) took ~121,000 minor page faults (~475 MB) and 0.3-0.4 s of system
-    time each. With one arena that neither maps large blocks separately nor trims, a step reuses
-    the pages of the step before: no faults. What that saves depends on the hour: on this
-    project's shared 2-core VM a fault costs far more when the host is busy, and in such a
-    window the step ran 23-38 % faster (6 of 6 pairs); in a quiet one 0.94-1.04 (8 pairs), and
-    0.91x / 0.86x in two more rounds (2026-12-24 13:47-14:03 UTC; 4,100-4,400 faults per step
-    against 122,000). The cost is compile time, the heap without ``mmap`` serving the
-    compiler's large blocks: a train-step compile took 7-22 % longer (three pairs, 3x the system
-    time), so it pays off over many executions (training, evaluating a data set: the CLIs apply
-    it) and not in the test suite or the notebook, which mostly compile (``docs/performance.md``,
-    "glibc's allocator").
+    128x160 train step (N=3) took 121,000-165,000 minor page faults and 0.3-0.4 s of system
+    time. With one arena that neither maps large blocks separately nor trims, a step reuses the
+    pages of the step before. That pays in a process that loads its train step from a warm
+    compilation cache: steps 0.71-0.95x as long (``bench_train.py``, whose timed process loads
+    the step; 2026-12-24/25, AMD EPYC Zen 3 and Zen 5). In a process that compiles the step
+    itself, as every ``train.py`` run with an empty cache does, the compiler's blocks fragment
+    the one arena, and every later step spent its time in malloc's searches (``_int_malloc``,
+    23 % of the steps' CPU samples under ``perf``): 3.3-4.5 s against 1.9-2.4 s for the same
+    step in a process without the settings (7-12 steps after the compile, four times each), ``train.py``
+    itself (synthetic preset at 128x160, empty cache, twice each) 0.29 / 0.32 against 0.37 / 0.49
+    samples/s (medians), and
+    the compile took 10-20 s longer (2026-12-25, AMD EPYC Zen 5, 2 cores; ``docs/performance.md``,
+    "glibc's allocator"). Applying them after the compile does not help: the threads keep the
+    arenas they have, whose large blocks are mapped afresh whatever ``M_MMAP_MAX`` says
+    (148,000-155,000 faults per step), and ``malloc_trim`` after the compile did not either.
 
     ``workload="inference"`` (``eval.py``, the demo, ``recalibrate``) keeps glibc's defaults.
     A heap that never shrinks keeps every page it ever handed out, and a forward's large
@@ -161,14 +172,23 @@ def set_cpu_malloc(enabled: bool = True, workload: str = "training") -> bool:
     return all(mallopt(parameter, value) == 1 for parameter, value in settings)
 
 
-def prepare_cpu_process(workload: str = "training") -> dict[str, bool]:
-    """:func:`set_cpu_xla_flags` and :func:`set_cpu_malloc` (for ``workload``: ``"training"`` or
-    ``"inference"``): what the CLIs and the benchmarks call before JAX's first computation (the
-    notebook calls the first only). Each can be switched off by its environment variable;
-    neither does anything once JAX's backends started.
+def prepare_cpu_process(workload: str = "training", malloc: bool | None = None) -> dict[str, bool]:
+    """:func:`set_cpu_xla_flags`, and :func:`set_cpu_malloc` for ``workload`` (``"training"`` or
+    ``"inference"``) when ``malloc`` is True or, left ``None``, when ``$CTMVS_JAX_CPU_MALLOC`` is
+    ``1``/``true``/``yes``/``on``: what the CLIs and the benchmarks call before JAX's first
+    computation (the notebook calls the first only). Neither does anything once JAX's backends
+    started; ``$CTMVS_JAX_CPU_XLA_FLAGS=0`` switches the flags off.
+
+    The allocator settings are opt-in: in a process that compiles its train step itself, as
+    every ``train.py`` run with an empty compilation cache does, they made every later step
+    slower (see :func:`set_cpu_malloc`); where the step is loaded from a warm cache they save
+    page faults.
 
     Returns ``{"xla_flags": ..., "malloc": ...}``, what each of the two returned."""
-    return {"xla_flags": set_cpu_xla_flags(), "malloc": set_cpu_malloc(workload=workload)}
+    if malloc is None:
+        malloc = _switched_on(CPU_MALLOC_SWITCH_ENV)
+    return {"xla_flags": set_cpu_xla_flags(),
+            "malloc": set_cpu_malloc(enabled=malloc, workload=workload)}
 
 
 def enable_compilation_cache(directory: str | os.PathLike | None = None, enabled: bool = True,

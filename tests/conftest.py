@@ -17,12 +17,10 @@ os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
 # multiply-adds): the SfM test's photos are sensitive to it and render in ``full_xla_optimization``.
 # ``JAX_DISABLE_MOST_OPTIMIZATIONS=0`` runs the suite fully optimised.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
-# For the same reason glibc's allocator keeps its defaults here and in the CLIs the tests start
-# (``ctmvs_jax.compilation.set_cpu_malloc``, which the CLIs apply otherwise): without ``mmap`` the
-# compiler's large blocks come from the heap, and a train-step compile took 7-22 % longer
-# (2026-12-24, AMD EPYC AVX2, three pairs, 3x the system time), while what it saves is page
-# faults at every executed step.
-os.environ.setdefault("CTMVS_JAX_CPU_MALLOC", "0")
+# glibc's allocator keeps its defaults here and in the CLIs the tests start, whatever the caller's
+# environment says (``ctmvs_jax.compilation.set_cpu_malloc``, opt-in with
+# ``CTMVS_JAX_CPU_MALLOC=1``): in one arena the compiler's blocks make compiles 10-20 % longer.
+os.environ["CTMVS_JAX_CPU_MALLOC"] = "0"
 
 # One persistent compilation cache for the whole test session, in a fresh temporary folder:
 # pytest's first process creates it (and removes it at exit), its xdist workers and every

@@ -150,6 +150,30 @@ def test_cpu_malloc_for_inference_keeps_glibcs_defaults():
     assert training_faults * 10 < inference_faults, (training_faults, inference_faults)
 
 
+def test_prepare_cpu_process_applies_the_allocator_settings_only_when_asked():
+    """As the CLIs start, glibc's defaults stay (a large block is mapped afresh at every
+    allocation): the training settings slowed every step of a process that compiled its train
+    step. ``$CTMVS_JAX_CPU_MALLOC=1`` or ``malloc=True`` applies them (the block's pages are
+    reused); never for inference, nor with ``malloc=False``."""
+    def faults(setup):  # page faults of the second allocation in a fresh process
+        return int(_fresh_python(textwrap.dedent(setup) + MALLOC_FAULTS_SCRIPT).split()[-1])
+
+    default_faults = faults("""
+        from ctmvs_jax import compilation
+        assert compilation.prepare_cpu_process() == {"xla_flags": True, "malloc": False}
+    """)
+    opted_in_faults = faults("""
+        import os
+        from ctmvs_jax import compilation
+        os.environ[compilation.CPU_MALLOC_SWITCH_ENV] = "1"
+        assert compilation.prepare_cpu_process("inference")["malloc"] is False
+        assert compilation.prepare_cpu_process(malloc=False)["malloc"] is False
+        assert compilation.prepare_cpu_process()["malloc"] is True
+    """)
+    assert default_faults >= 32, default_faults  # 64 MB: a fault per (huge) page at the least
+    assert opted_in_faults * 10 < default_faults, (opted_in_faults, default_faults)
+
+
 def test_cpu_malloc_names_an_unknown_workload():
     with pytest.raises(ValueError, match="workload 'serving'.*'inference', 'training'"):
         compilation.set_cpu_malloc(workload="serving")
