@@ -3,9 +3,10 @@ CLIs, the demo, the benchmarks and the notebook.
 
 On 2 CPU cores, with the flags below, a forward (N=3, 128x160) compiles in 10-16 s and a train
 step in 64-70 s (AMD EPYC Zen 5, 2026-12-25; 77-120 s on Zen 3 and Zen 5 with the allocator
-settings the CLIs applied until then; 9 s and 44-51 s on a Zen 4 machine without either); with the cache warm a second process loads the compiled
-executables from disk instead (README and ``docs/performance.md``, "Persistent compilation
-cache"; ``benchmarks/bench_compile.py`` measures the first-run / second-run times).
+settings the CLIs applied until then; 9 s and 44-51 s on a Zen 4 machine without either); with
+the cache warm a second process loads the compiled executables from disk instead (README and
+``docs/performance.md``, "Persistent compilation cache"; ``benchmarks/bench_compile.py``
+measures the first-run / second-run times).
 
 Call :func:`enable_compilation_cache` once, before the first compilation::
 
@@ -38,8 +39,9 @@ window, see ``docs/performance.md``): forward N=5 512x640 26.8 -> 19.0 s and pea
 1.31 GB."""
 
 
-CPU_MALLOC_SWITCH_ENV = "CTMVS_JAX_CPU_MALLOC"  # "1"/"true"/"yes"/"on": prepare_cpu_process applies
-# set_cpu_malloc; "0"/"false"/"no"/"off": set_cpu_malloc does nothing either; unset: only direct calls
+# "1"/"true"/"yes"/"on": prepare_cpu_process applies set_cpu_malloc; "0"/"false"/"no"/"off":
+# set_cpu_malloc does nothing either; unset: only a direct call of set_cpu_malloc applies it.
+CPU_MALLOC_SWITCH_ENV = "CTMVS_JAX_CPU_MALLOC"
 # glibc's mallopt() parameters (<malloc.h>) and the values set_cpu_malloc gives them.
 _M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8
 CPU_MALLOC_SETTINGS = {
@@ -120,13 +122,13 @@ def set_cpu_malloc(enabled: bool = True, workload: str = "training") -> bool:
     itself, as every ``train.py`` run with an empty cache does, the compiler's blocks fragment
     the one arena, and every later step spent its time in malloc's searches (``_int_malloc``,
     23 % of the steps' CPU samples under ``perf``): 3.3-4.5 s against 1.9-2.4 s for the same
-    step in a process without the settings (7-12 steps after the compile, four times each), ``train.py``
-    itself (synthetic preset at 128x160, empty cache, twice each) 0.29 / 0.32 against 0.37 / 0.49
-    samples/s (medians), and
-    the compile took 10-20 s longer (2026-12-25, AMD EPYC Zen 5, 2 cores; ``docs/performance.md``,
-    "glibc's allocator"). Applying them after the compile does not help: the threads keep the
-    arenas they have, whose large blocks are mapped afresh whatever ``M_MMAP_MAX`` says
-    (148,000-155,000 faults per step), and ``malloc_trim`` after the compile did not either.
+    step in a process without the settings (7-12 steps after the compile, four times each),
+    ``train.py`` itself (synthetic preset at 128x160, empty cache, twice each) 0.29 / 0.32
+    against 0.37 / 0.49 samples/s (medians), and the compile took 10-20 s longer (2026-12-25,
+    AMD EPYC Zen 5, 2 cores; ``docs/performance.md``, "glibc's allocator"). Applying them after
+    the compile does not help: the threads keep the arenas they have, whose large blocks are
+    mapped afresh whatever ``M_MMAP_MAX`` says (148,000-155,000 faults per step), and
+    ``malloc_trim`` after the compile did not either.
 
     ``workload="inference"`` (``eval.py``, the demo, ``recalibrate``) keeps glibc's defaults.
     A heap that never shrinks keeps every page it ever handed out, and a forward's large
