@@ -54,12 +54,15 @@ defaults (measured faster at every forward size, see :func:`set_cpu_malloc`)."""
 ACCELERATOR_PLUGINS = ("jax_plugins", "libtpu")  # JAX's GPU plugins live in ``jax_plugins``
 
 
+def _switch(variable: str) -> bool | None:
+    """``$variable`` as a switch: True for 1/true/yes/on, False for 0/false/no/off, else None."""
+    value = os.environ.get(variable, "").strip().lower()
+    return {"1": True, "true": True, "yes": True, "on": True,
+            "0": False, "false": False, "no": False, "off": False}.get(value)
+
+
 def _switched_off(variable: str) -> bool:
-    return os.environ.get(variable, "1").strip().lower() in ("0", "false", "no", "off")
-
-
-def _switched_on(variable: str) -> bool:
-    return os.environ.get(variable, "0").strip().lower() in ("1", "true", "yes", "on")
+    return _switch(variable) is False
 
 
 def _backends_started() -> bool:
@@ -188,7 +191,7 @@ def prepare_cpu_process(workload: str = "training", malloc: bool | None = None) 
 
     Returns ``{"xla_flags": ..., "malloc": ...}``, what each of the two returned."""
     if malloc is None:
-        malloc = _switched_on(CPU_MALLOC_SWITCH_ENV)
+        malloc = _switch(CPU_MALLOC_SWITCH_ENV) is True
     return {"xla_flags": set_cpu_xla_flags(),
             "malloc": set_cpu_malloc(enabled=malloc, workload=workload)}
 
