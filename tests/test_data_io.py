@@ -109,6 +109,43 @@ def test_pfm_malformed_names_file_and_line(tmp_path, content, line, message):
     assert err.value.line == line
 
 
+@pytest.mark.parametrize("header", [
+    b"Pf\r\n4 3\r\n-1.0\r\n",   # CRLF
+    b"Pf\n 4  3 \n -1 \n",       # blanks around the fields
+    b"Pf\n4\n3\n-1.0\n",         # width and height on two lines (OpenCV reads it)
+    b"Pf\n4 3 -1.0\n",           # dims and scale on one line
+    b"Pf 4 3 -1.0\n",             # the whole header on one line
+])
+def test_pfm_header_whitespace_variants_read_the_same_values(tmp_path, header):
+    data = np.arange(12, dtype=np.float32).reshape(3, 4)
+    path = tmp_path / "v.pfm"
+    path.write_bytes(header + np.flipud(data).astype("<f4").tobytes())
+    np.testing.assert_array_equal(io.read_pfm(path)[0], data)
+    assert io.pfm_shape(path) == (3, 4)
+
+
+@pytest.mark.parametrize("extra, where", [(b"\n", "header"), (b"\0\0\0\0", "data")])
+def test_pfm_with_more_bytes_than_the_header_claims_is_an_error(tmp_path, extra, where):
+    # an extra blank line after the scale would shift every value by a byte: refused, as is
+    # trailing data (the official reader's reshape fails on it too)
+    raster = np.flipud(np.arange(12, dtype=np.float32).reshape(3, 4)).astype("<f4").tobytes()
+    path = tmp_path / "long.pfm"
+    path.write_bytes(b"Pf\n4 3\n-1.0\n" + (extra + raster if where == "header" else raster + extra))
+    with pytest.raises(MVSFormatError, match=rf"long.pfm:4: expected 12 float32 values .*found "
+                                             rf"{48 + len(extra)} bytes, {len(extra)} more"):
+        io.read_pfm(path)
+
+
+def test_pfm_channels_requirement_names_the_file(tmp_path):
+    io.write_pfm(tmp_path / "rgb.pfm", np.zeros((2, 3, 3), np.float32))
+    with pytest.raises(MVSFormatError, match=r"rgb.pfm:1: expected a 1-channel PFM \(Pf\), got a "
+                                             r"3-channel one"):
+        io.read_pfm(tmp_path / "rgb.pfm", channels=1)
+    with pytest.raises(MVSFormatError, match="expected a 1-channel PFM"):
+        io.pfm_shape(tmp_path / "rgb.pfm", channels=1)
+    assert io.read_pfm(tmp_path / "rgb.pfm", channels=3)[0].shape == (2, 3, 3)
+
+
 def test_pfm_shape_reads_only_the_header(tmp_path):
     io.write_pfm(tmp_path / "a.pfm", np.zeros((3, 5), np.float32))
     io.write_pfm(tmp_path / "c.pfm", np.zeros((2, 4, 3), np.float32))
@@ -318,6 +355,18 @@ def test_mask_threshold_is_the_official_greater_than_10(tmp_path):
     mask = np.array([[True, False], [False, True]])
     io.write_mask(tmp_path / "w.png", mask)
     np.testing.assert_array_equal(io.read_mask(tmp_path / "w.png"), mask)
+
+
+def test_a_0_1_mask_is_read_as_binary_not_thresholded_empty(tmp_path):
+    # binary masks written by other tools: value > 10 would make every one empty
+    grey = np.array([[0, 1, 1, 0]], np.uint8)
+    cv2.imwrite(str(tmp_path / "g.png"), grey)
+    np.testing.assert_array_equal(io.read_mask(tmp_path / "g.png"), [[False, True, True, False]])
+    rgba = np.dstack([grey, grey, grey, np.full_like(grey, 255)])  # opaque alpha is not a value
+    cv2.imwrite(str(tmp_path / "c.png"), rgba)
+    np.testing.assert_array_equal(io.read_mask(tmp_path / "c.png"), [[False, True, True, False]])
+    cv2.imwrite(str(tmp_path / "z.png"), np.zeros((1, 4), np.uint8))
+    assert not io.read_mask(tmp_path / "z.png").any()
 
 
 def test_unreadable_image_names_the_file(tmp_path):

@@ -1,8 +1,7 @@
 """The file formats of the MVS data sets, read and written exactly as they ship.
 
-- **PFM** (``.pfm``): ``PF`` (colour) or ``Pf`` (grey) header line, ``"W H"`` line, a scale line
-  whose sign gives the byte order (negative = little-endian), then ``H * W * C`` float32 values
-  stored bottom row first (the reader flips them so row 0 is the top of the image).
+- **PFM** (``.pfm``): :mod:`ctmvs_jax.data.pfm` (re-exported here): ``PF`` / ``Pf``, ``W H``, a
+  scale whose sign gives the byte order, then ``H * W * C`` float32 values bottom row first.
 - **MVSNet camera** (``*_cam.txt``)::
 
       extrinsic
@@ -27,10 +26,11 @@
 - **pair.txt**: the number of views, then per view a line with the reference id and a line
   ``M src_1 score_1 ... src_M score_M`` (a view may not be its own source).
 - **Images** (``.png``/``.jpg``) as float32 RGB in [0, 1]; **masks** (DTU ``depth_visual_*.png``)
-  as ``value > 10`` (the official threshold on the 8-bit grey value). A JPEG must end with its
-  EOI marker and a PNG with its IEND chunk (a truncated file is an error, not a partly grey
-  image); :func:`check_image` also decodes the whole stream strictly with PIL, which catches
-  corrupt data inside it (OpenCV only prints libjpeg's warning and returns the image).
+  as ``value > 10`` (the official threshold on the 8-bit grey value; a 0/1 mask as
+  ``value > 0``). A JPEG must end with its EOI marker and a PNG with its IEND chunk (a truncated
+  file is an error, not a partly grey image); :func:`check_image` also decodes the whole stream
+  strictly with PIL, which catches corrupt data inside it (OpenCV only prints libjpeg's warning
+  and returns the image).
 - **Scan lists**: one name per line.
 
 All arrays are numpy; matrices and images are float32.
@@ -45,15 +45,15 @@ from dataclasses import dataclass
 from importlib import resources
 from io import BytesIO
 from pathlib import Path
-from typing import Sequence, Union
+from typing import Sequence
 
 import cv2
 import numpy as np
 from PIL import Image
 
 from .camera_values import ROTATION_TOLERANCE, intrinsic_problem, rotation_problem, sweep_problem
-
-PathLike = Union[str, os.PathLike]
+from .errors import MVSFormatError, PathLike, require_file
+from .pfm import pfm_shape, read_pfm, write_pfm
 
 # The official DTU mask threshold: depth_visual pixels brighter than this are valid.
 MASK_THRESHOLD = 10
@@ -64,127 +64,6 @@ __all__ = [
     "write_list", "packaged_list", "require_file", "check_image", "pfm_shape", "MASK_THRESHOLD",
     "ROTATION_TOLERANCE",
 ]
-
-
-class MVSFormatError(ValueError):
-    """A malformed data file. The message names the file, the (1-based) line and what was expected."""
-
-    def __init__(self, path: PathLike, line: int | None, message: str):
-        where = f"{os.fspath(path)}:{line}" if line is not None else os.fspath(path)
-        super().__init__(f"{where}: {message}")
-        self.path = os.fspath(path)
-        self.line = line
-
-
-def require_file(path: PathLike, what: str = "file") -> Path:
-    """Return ``path`` as a ``Path`` or raise ``FileNotFoundError`` with its full absolute path."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"missing {what}: expected {path.resolve()}")
-    return path
-
-
-# ----------------------------------------------------------------------------------------------
-# PFM
-# ----------------------------------------------------------------------------------------------
-
-def _read_pfm_header(f, path: Path) -> tuple[int, int, int, float]:
-    """Parse the three header lines of an open PFM file: ``(width, height, channels, scale)``.
-
-    Checks that the file holds the ``width * height * channels`` float32 values the header
-    claims before anything is allocated for them.
-    """
-    header = f.readline().rstrip(b"\r\n").strip()
-    if header == b"PF":
-        channels = 3
-    elif header == b"Pf":
-        channels = 1
-    else:
-        raise MVSFormatError(path, 1, f"expected PFM header 'PF' or 'Pf', got {header[:20]!r}")
-    dims = f.readline().decode("ascii", errors="replace")
-    match = re.match(r"^\s*(\d+)\s+(\d+)\s*$", dims)
-    if not match:
-        raise MVSFormatError(path, 2, f"expected '<width> <height>', got {dims.strip()!r}")
-    width, height = int(match.group(1)), int(match.group(2))
-    if width == 0 or height == 0:
-        raise MVSFormatError(path, 2, f"expected a positive width and height, got {width}x{height}")
-    scale_line = f.readline().decode("ascii", errors="replace").strip()
-    try:
-        scale = float(scale_line)
-    except ValueError:
-        raise MVSFormatError(path, 3, f"expected a float scale (negative = little-endian), "
-                                      f"got {scale_line!r}") from None
-    if scale == 0 or not np.isfinite(scale):
-        raise MVSFormatError(path, 3, f"expected a finite non-zero scale (its sign gives the byte "
-                                      f"order), got {scale_line!r}")
-    count = width * height * channels
-    available = (os.fstat(f.fileno()).st_size - f.tell()) // 4
-    if count > available:
-        raise MVSFormatError(path, 4, f"expected {count} float32 values ({width}x{height}x"
-                                      f"{channels}, as line 2 says), found {available}")
-    return width, height, channels, scale
-
-
-def pfm_shape(path: PathLike) -> tuple[int, ...]:
-    """Check a PFM's header against its size without reading the data: ``(H, W)`` or ``(H, W, 3)``."""
-    path = require_file(path, "PFM file")
-    with open(path, "rb") as f:
-        width, height, channels, _ = _read_pfm_header(f, path)
-    return (height, width, 3) if channels == 3 else (height, width)
-
-
-def read_pfm(path: PathLike, contiguous: bool = True) -> tuple[np.ndarray, float]:
-    """Read a PFM file.
-
-    Args:
-      contiguous: False may return a top-row-first *view* of the stored rows (no copy; only for
-        native byte order) for callers that slice it down anyway.
-
-    Returns:
-      ``(data, scale)``: ``data`` float32 ``[H, W]`` (``Pf``) or ``[H, W, 3]`` (``PF``), top row
-      first, in native byte order; ``scale`` the absolute value of the header scale.
-    Raises:
-      MVSFormatError naming the file and line for a bad header, or one that claims more values
-      than the file holds (checked before allocating).
-    """
-    path = require_file(path, "PFM file")
-    with open(path, "rb") as f:
-        width, height, channels, scale = _read_pfm_header(f, path)
-        endian = "<" if scale < 0 else ">"
-        data = np.fromfile(f, dtype=endian + "f4", count=width * height * channels)
-    data = data.reshape((height, width, channels) if channels == 3 else (height, width))[::-1]
-    if not contiguous and data.dtype.isnative:
-        return data, abs(scale)
-    # One copy: to native byte order (if needed) and top-row-first contiguous memory.
-    return np.ascontiguousarray(data, dtype=np.float32), abs(scale)
-
-
-def write_pfm(path: PathLike, array: np.ndarray, scale: float = 1.0,
-              little_endian: bool = True) -> None:
-    """Write ``array`` (``[H, W]``, ``[H, W, 1]`` or ``[H, W, 3]``, cast to float32) as PFM.
-
-    The rows are stored bottom first, as the format requires; ``little_endian`` picks the byte
-    order (the scale's sign records it: negative = little-endian, what the official code writes).
-    """
-    array = np.asarray(array)
-    if array.ndim == 3 and array.shape[2] == 1:
-        array = array[..., 0]
-    if array.ndim == 2:
-        header = b"Pf\n"
-    elif array.ndim == 3 and array.shape[2] == 3:
-        header = b"PF\n"
-    else:
-        raise ValueError(f"write_pfm({os.fspath(path)}): expected [H, W], [H, W, 1] or [H, W, 3], "
-                         f"got shape {array.shape}")
-    if scale <= 0:
-        raise ValueError(f"write_pfm({os.fspath(path)}): expected a positive scale, got {scale}")
-    data = np.flipud(array).astype(("<" if little_endian else ">") + "f4")
-    signed = -scale if little_endian else scale
-    with open(path, "wb") as f:
-        f.write(header)
-        f.write(f"{array.shape[1]} {array.shape[0]}\n".encode("ascii"))
-        f.write(f"{signed:f}\n".encode("ascii"))
-        f.write(np.ascontiguousarray(data).tobytes())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -538,16 +417,19 @@ def write_image(path: PathLike, image: np.ndarray, jpeg_quality: int = 95) -> No
 def read_mask(path: PathLike, threshold: int = MASK_THRESHOLD) -> np.ndarray:
     """Read a mask image as bool ``[H, W]``: ``value > threshold`` (10, as the official loaders).
 
-    A colour image counts a pixel as valid if any channel passes the threshold.
+    A colour image counts a pixel as valid if any colour channel passes the threshold (alpha
+    is ignored). A 0/1 mask (no value above 1, as tools other than DTU's ``depth_visual``
+    write binary masks) is read as ``value > 0``: the threshold would make it empty.
     """
     path = require_file(path, "mask image")
     img = cv2.imdecode(_encoded(path, "mask image"), _READ_ANY)
     if img is None:
         raise MVSFormatError(path, None, "expected a mask image (8-bit PNG) that OpenCV can decode")
-    mask = img > threshold
-    if mask.ndim == 3:
-        mask = mask[..., :3].any(axis=2)
-    return mask
+    values = img[..., :3] if img.ndim == 3 else img
+    if values.size and values.max() == 1:
+        threshold = min(threshold, 0)
+    mask = values > threshold
+    return mask.any(axis=2) if mask.ndim == 3 else mask
 
 
 def write_mask(path: PathLike, mask: np.ndarray) -> None:
