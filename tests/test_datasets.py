@@ -6,6 +6,7 @@ import dataclasses
 import logging
 import shutil
 
+import cv2
 import numpy as np
 import pytest
 
@@ -204,6 +205,51 @@ def test_dtu_train_errors_on_a_broken_folder(data, tmp_path):
     (root / "Cameras" / "pair.txt").unlink()
     with pytest.raises(FileNotFoundError, match=str((root / "Cameras" / "pair.txt").resolve())):
         DTUTrainDataset(cfg, "train")
+
+
+def test_dtu_train_gt_from_other_tools_0_1_masks_and_non_finite_depth(data, tmp_path):
+    root = tmp_path / "dtu"
+    shutil.copytree(data["dtu_train"], root)
+    cfg = dtu_config(data, root=str(root), train_light_idx=3)
+    ds = DTUTrainDataset(cfg, "train")
+    expected = ds[0]
+    raw = root / "Depths_raw" / ds.metas[0].scan
+    for vid in ds.metas[0].view_ids:
+        visual = raw / f"depth_visual_{vid:04d}.png"
+        cv2.imwrite(str(visual), (cv2.imread(str(visual), 0) > 10).astype(np.uint8))  # 0/1 mask
+        depth_path = raw / f"depth_map_{vid:04d}.pfm"
+        depth = io.read_pfm(depth_path)[0]
+        io.write_pfm(depth_path, np.where(depth > 0, depth, np.nan))  # NaN = "no depth"
+    sample = ds[0]
+    for stage in STAGES:
+        np.testing.assert_array_equal(sample["mask"][stage], expected["mask"][stage])
+        np.testing.assert_array_equal(sample["depth"][stage], expected["depth"][stage])
+        assert np.isfinite(sample["src_depths"][stage]).all()
+
+
+def test_dtu_train_refuses_a_mask_unlike_its_depth_map_and_a_colour_pfm(data, tmp_path):
+    root = tmp_path / "dtu"
+    shutil.copytree(data["dtu_train"], root)
+    ds = DTUTrainDataset(dtu_config(data, root=str(root), train_light_idx=3), "train")
+    raw = root / "Depths_raw" / ds.metas[0].scan
+    vid = ds.metas[0].view_ids[0]
+    visual = raw / f"depth_visual_{vid:04d}.png"
+    good = visual.read_bytes()
+    cv2.imwrite(str(visual), cv2.imread(str(visual), 0)[:-4])  # would crop misaligned
+    message = rf"{visual}: expected a \d+x\d+ mask \(the size of its depth map depth_map_{vid:04d}"
+    for run in (ds.validate, lambda: ds[0]):
+        with pytest.raises(MVSFormatError, match=message):
+            run()
+    visual.write_bytes(good)
+    depth_path = raw / f"depth_map_{vid:04d}.pfm"
+    depth = io.read_pfm(depth_path)[0]
+    io.write_pfm(depth_path, np.repeat(depth[..., None], 3, axis=2))
+    for run in (ds.validate, lambda: ds[0]):
+        with pytest.raises(MVSFormatError, match=f"{depth_path}:1: expected a 1-channel PFM"):
+            run()
+    io.write_pfm(depth_path, depth[::2, ::2])  # the 1/4 "Depths" variant: too small to crop
+    with pytest.raises(MVSFormatError, match=f"{depth_path}: prepare_dtu_hr"):
+        ds.validate()
 
 
 # ---------------------------------------------------------------------------------------------- DTU eval / general
@@ -462,6 +508,22 @@ def test_blendedmvs_skips_short_views_and_needs_four_field_cams(data, tmp_path):
     io.write_cam(path, c.replace(num_depth=None, depth_max=None))
     with pytest.raises(MVSFormatError, match="expected the 4-field depth line"):
         ds[0]
+
+
+def test_blendedmvs_non_finite_depth_is_no_depth(data, tmp_path):
+    root = tmp_path / "bld"
+    shutil.copytree(data["blendedmvs"], root)
+    ds = BlendedMVSDataset(bld_config(data, root=str(root)), "train")
+    expected = ds[0]
+    for vid in ds.metas[0].view_ids:
+        path = root / ds.metas[0].scan / "rendered_depth_maps" / f"{vid:08d}.pfm"
+        depth = io.read_pfm(path)[0]
+        io.write_pfm(path, np.where(depth > 0, depth, np.inf))
+    sample = ds[0]
+    for stage in STAGES:
+        np.testing.assert_array_equal(sample["mask"][stage], expected["mask"][stage])
+        assert np.isfinite(sample["depth"][stage]).all()
+        assert np.isfinite(sample["src_depths"][stage]).all()
 
 
 # ---------------------------------------------------------------------------------------------- factory

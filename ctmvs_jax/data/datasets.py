@@ -32,8 +32,9 @@ from .io import Camera, MVSFormatError
 from .scene import DTU_NUM_LIGHTS
 from .loader_base import (FewViews, Meta, MVSDataset, check_image_size, intrinsic_quarter,
                           positive_field)
-from .samples import (STAGES, depth_hypotheses, nearest_pyramid, prepare_dtu_hr, resize_to,
-                      scale_mvs_input, stack_pyramids, stage_proj_matrices)
+from .samples import (STAGES, depth_hypotheses, finite_ground_truth, nearest_pyramid,
+                      prepare_dtu_hr, resize_to, scale_mvs_input, stack_pyramids,
+                      stage_proj_matrices)
 
 __all__ = ["FewViews", "Meta", "MVSDataset", "DTUTrainDataset", "MVSEvalDataset",
            "TanksAndTemplesDataset", "BlendedMVSDataset", "build_dataset", "DATASETS"]
@@ -100,14 +101,32 @@ class DTUTrainDataset(MVSDataset):
             self._add_views(scan, pairs, lights)
         self._report()
 
-    def _prepared(self, path: Path, reader) -> dict[str, np.ndarray]:
-        array = reader(path)
+    def _cropped(self, path: Path, array: np.ndarray) -> np.ndarray:
+        """A Depths_raw map (depth or mask) halved and centre-cropped to the images' size."""
         try:
-            prepared = prepare_dtu_hr(array, self.height, self.width).astype(np.float32)
-            return nearest_pyramid(prepared)
+            return prepare_dtu_hr(array, self.height, self.width).astype(np.float32)
         except ValueError as err:
             raise MVSFormatError(path, None, f"{err} (expected DTU's 1600x1200 Depths_raw or a "
                                              f"map at least twice the image size)") from None
+
+    def _check_gt_sizes(self, depth_path: Path, depth_shape, mask_path: Path, mask_shape) -> None:
+        """The depth map must halve to at least the images' size, and the mask have its size
+        (both are cropped alike)."""
+        h, w = depth_shape[:2]
+        if h // 2 < self.height or w // 2 < self.width:
+            self._cropped(depth_path, np.zeros((h, w), np.float32))  # raises, naming the file
+        check_image_size(mask_path, mask_shape, (h, w),
+                         f"mask (the size of its depth map {depth_path.name})")
+
+    def _ground_truth(self, depth_path: Path, mask_path: Path) -> tuple[dict, dict]:
+        """Depth and mask pyramids of one view: Depths_raw prepared as the official loader,
+        non-finite depths masked out (:func:`finite_ground_truth`)."""
+        depth = io.read_pfm(depth_path, contiguous=False, channels=1)[0]
+        mask = io.read_mask(mask_path)
+        self._check_gt_sizes(depth_path, depth.shape, mask_path, mask.shape)
+        depth, mask = finite_ground_truth(self._cropped(depth_path, depth),
+                                          self._cropped(mask_path, mask.view(np.uint8)))
+        return nearest_pyramid(depth), nearest_pyramid(mask)
 
     def _paths(self, scan: str, light: int | None, vid: int) -> tuple[Path, Path, Path, Path]:
         """(image, cam, depth map, mask) of one view."""
@@ -121,8 +140,8 @@ class DTUTrainDataset(MVSDataset):
         check_image_size(img_path, io.check_image(img_path), (self.height, self.width),
                     "image (DataConfig.height x width)")
         self._camera(cam_path)
-        io.pfm_shape(depth_path)
-        io.check_image(mask_path, "mask image")
+        self._check_gt_sizes(depth_path, io.pfm_shape(depth_path, channels=1), mask_path,
+                             io.check_image(mask_path, "mask image"))
 
     def _load(self, meta: Meta) -> dict:
         scan, light, view_ids = meta
@@ -137,8 +156,9 @@ class DTUTrainDataset(MVSDataset):
             images.append(img)
             extr.append(cam.extrinsic)
             intr.append(cam.intrinsic)  # already at 1/4 of the 640x512 images
-            depths.append(self._prepared(depth_path, lambda p: io.read_pfm(p, contiguous=False)[0]))
-            masks.append(self._prepared(mask_path, lambda p: io.read_mask(p).view(np.uint8)))
+            depth, mask = self._ground_truth(depth_path, mask_path)
+            depths.append(depth)
+            masks.append(mask)
             if i == 0:
                 interval = cam.depth_interval * self.interval_scale
                 depth_values = depth_hypotheses(cam.depth_min, interval, self.num_depth)
@@ -411,7 +431,8 @@ class BlendedMVSDataset(MVSDataset):
         size = (self.height, self.width)
         check_image_size(img_path, io.check_image(img_path), size, "image (DataConfig.height x width)")
         self._sweep(cam_path, self._camera(cam_path))
-        check_image_size(depth_path, io.pfm_shape(depth_path), size, "depth map (the image's size)")
+        check_image_size(depth_path, io.pfm_shape(depth_path, channels=1), size,
+                         "depth map (the image's size)")
 
     def _load(self, meta: Meta) -> dict:
         scan, _, view_ids = meta
@@ -424,10 +445,11 @@ class BlendedMVSDataset(MVSDataset):
                         "image (DataConfig.height x width)")
             cam = self._camera(cam_path)
             depth_min, interval = self._sweep(cam_path, cam)
-            depth = io.read_pfm(depth_path)[0]
+            depth = io.read_pfm(depth_path, channels=1)[0]
             check_image_size(depth_path, depth.shape, img.shape[:2], "depth map (the image's size)")
             depth_end = interval * (self.num_depth - 1) + depth_min
             mask = ((depth >= depth_min) & (depth <= depth_end)).astype(np.float32)
+            depth, mask = finite_ground_truth(depth, mask)  # (NaN / inf are outside the mask)
             images.append(img)
             extr.append(cam.extrinsic)
             intr.append(intrinsic_quarter(cam.intrinsic))

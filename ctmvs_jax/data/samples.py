@@ -23,7 +23,7 @@ STAGES = ("stage1", "stage2", "stage3")
 STAGE_SCALE = {"stage1": 4, "stage2": 2, "stage3": 1}  # image size / stage size
 
 __all__ = ["STAGES", "STAGE_SCALE", "stage_proj_matrices", "nearest_pyramid", "depth_hypotheses",
-           "scale_mvs_input", "resize_to", "prepare_dtu_hr", "stack_pyramids"]
+           "scale_mvs_input", "resize_to", "prepare_dtu_hr", "stack_pyramids", "finite_ground_truth"]
 
 
 def stage_proj_matrices(extrinsics: np.ndarray, intrinsics_stage1: np.ndarray) -> dict[str, np.ndarray]:
@@ -130,3 +130,17 @@ def prepare_dtu_hr(array: np.ndarray, height: int, width: int) -> np.ndarray:
                          f"{height}x{width} crop")
     y, x = (hh - height) // 2, (ww - width) // 2
     return np.ascontiguousarray(half[y:y + height, x:x + width])
+
+
+def finite_ground_truth(depth: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """GT ``depth`` with its non-finite values (NaN / inf: "no depth" as some tools write it) set
+    to 0 and cleared from ``mask`` (same shape, dtype kept); unchanged when all are finite.
+
+    A NaN GT depth would otherwise reach the losses and metrics, where ``0 * NaN`` is NaN even
+    at masked-out pixels (e.g. the FM loss's source depths, the validation's error sums).
+    """
+    finite = np.isfinite(depth)
+    if finite.all():
+        return depth, mask
+    return (np.where(finite, depth, 0).astype(depth.dtype),
+            np.where(finite, mask, 0).astype(mask.dtype))
