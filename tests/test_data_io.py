@@ -445,6 +445,17 @@ def test_packaged_tnt_lists_and_missing_list():
         io.packaged_list("dtu", "nope")
 
 
+def test_text_files_with_a_utf8_byte_order_mark(tmp_path):
+    # Windows editors start UTF-8 files with a BOM; the official positional cam parse skips line 1
+    bom = "\ufeff"
+    (tmp_path / "cam.txt").write_text(bom + DTU_CAM, encoding="utf-8")
+    assert io.read_cam(tmp_path / "cam.txt").depth_min == 425.0
+    (tmp_path / "pair.txt").write_text(bom + "2\n0\n1 1 5.0\n1\n1 0 5.0\n", encoding="utf-8")
+    assert io.read_pair(tmp_path / "pair.txt") == [(0, [1], [5.0]), (1, [0], [5.0])]
+    (tmp_path / "list.txt").write_text(bom + "scan1\r\nscan2\r\n", encoding="utf-8")
+    assert io.read_list(tmp_path / "list.txt") == ["scan1", "scan2"]
+
+
 def test_list_round_trip_and_empty_list(tmp_path):
     io.write_list(tmp_path / "l.txt", ["scan1", "scan2"])
     (tmp_path / "l.txt").write_text((tmp_path / "l.txt").read_text() + "\n\n")

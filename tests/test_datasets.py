@@ -157,7 +157,8 @@ def test_dtu_train_options(data, caplog):
     full = DTUTrainDataset(cfg, "val", num_views=V)[0]
     assert full["images"].shape[0] == V
     # 7 views = 6 sources: asking for 8 views skips every reference view by default ...
-    with pytest.raises(ValueError, match="no samples"):
+    with pytest.raises(ValueError, match=r"no samples \(\d+ reference views have fewer than "
+                                         r"num_views-1=7 source views .* few_views='pad'"):
         DTUTrainDataset(cfg, "train", num_views=8)
     # ... and pads (once-logged) with few_views="pad".
     caplog.clear()

@@ -33,6 +33,8 @@
   and returns the image).
 - **Scan lists**: one name per line.
 
+Text files may start with a UTF-8 byte-order mark (Windows editors write one): it is skipped.
+
 All arrays are numpy; matrices and images are float32.
 """
 
@@ -149,7 +151,7 @@ def read_cam(path: PathLike, *, require_sweep: bool = True) -> Camera:
       FileNotFoundError with the full path if the file does not exist.
     """
     path = require_file(path, "camera file")
-    with open(path, "r", encoding="utf-8", errors="replace") as f:
+    with open(path, "r", encoding="utf-8-sig", errors="replace") as f:
         lines = [line.rstrip("\r\n") for line in f]
     # (lineno, text) of the non-empty lines, 1-based numbering as an editor shows it.
     rows = [(i + 1, line) for i, line in enumerate(lines) if line.strip()]
@@ -268,7 +270,7 @@ def read_pair(path: PathLike) -> list[Pair]:
     view listed as its own source is an error.
     """
     path = require_file(path, "pair file")
-    with open(path, "r", encoding="utf-8", errors="replace") as f:
+    with open(path, "r", encoding="utf-8-sig", errors="replace") as f:
         rows = [(i + 1, line.strip()) for i, line in enumerate(f) if line.strip()]
     if not rows:
         raise MVSFormatError(path, 1, "expected the number of views, found an empty file")
@@ -448,7 +450,7 @@ def write_mask(path: PathLike, mask: np.ndarray) -> None:
 def read_list(path: PathLike) -> list[str]:
     """Read a scan or scene list: one name per line, blank lines ignored."""
     path = require_file(path, "list file")
-    with open(path, "r", encoding="utf-8") as f:
+    with open(path, "r", encoding="utf-8-sig") as f:
         names = [line.strip() for line in f if line.strip()]
     if not names:
         raise MVSFormatError(path, 1, "expected at least one scan/scene name, found none")

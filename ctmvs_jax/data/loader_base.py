@@ -120,8 +120,20 @@ class MVSDataset:
                            self.split, sum(self._empty.values()),
                            ", ".join(f"{s}: {n}" for s, n in sorted(self._empty.items())))
         if not self.metas:
-            raise ValueError(f"{name}({self.split}) under {self.root.resolve()}: no samples (every "
-                             f"reference view lacks source views, or the scan list is empty)")
+            raise ValueError(f"{name}({self.split}) under {self.root.resolve()}: no samples "
+                             f"({self._no_samples_reason()})")
+
+    def _no_samples_reason(self) -> str:
+        """Why :meth:`_add_views` kept no sample, for the error."""
+        short, empty = sum(self._short.values()), sum(self._empty.values())
+        if short and self.few_views == "skip":
+            return (f"{short} reference views have fewer than num_views-1={self.num_views - 1} "
+                    f"source views in pair.txt and were skipped (few_views='skip'"
+                    + (f"; {empty} have none" if empty else "") + "): lower num_views or pass "
+                    f"few_views='pad'")
+        if empty:
+            return f"all {empty} reference views have no source view in pair.txt"
+        return "the scan list is empty or pair.txt lists no view"
 
     def _camera(self, path: Path) -> Camera:
         cam = self._cams.get(path)
