@@ -65,7 +65,11 @@ def read_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
         header = handle.read(4096).split(b"end_header", 1)[0]
     if _EMPTY_VERTEX.search(header):
         return np.zeros((0, 3), np.float64), None
-    geometry = trimesh.load(path, process=False)
+    try:
+        geometry = trimesh.load(path, process=False)
+    except Exception as err:  # trimesh raises several types, none naming the file
+        raise ValueError(f"read_ply: {path}: expected a PLY point cloud or mesh that trimesh can "
+                         f"read, got {type(err).__name__}: {err}") from err
     if isinstance(geometry, trimesh.Scene) and not geometry.geometry:
         return np.zeros((0, 3), np.float64), None  # a valid PLY with no vertices
     if not hasattr(geometry, "vertices"):

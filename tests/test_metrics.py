@@ -225,6 +225,30 @@ def test_voxel_downsample_averages_per_voxel():
     np.testing.assert_allclose(sorted(map(tuple, out)), [(0.2, 0.2, 0.2), (1.2, 0.0, 0.0)])
 
 
+def test_voxel_downsample_and_fscore_with_a_far_stray_point():
+    # one stray point 1e9 from the rest: the voxel grid has more cells than an int64 counts
+    pts = np.array([[0.1, 0.1, 0.1], [0.3, 0.3, 0.3], [1.2, 0.0, 0.0], [1e9, 1e9, 1e9]])
+    out = metrics.voxel_downsample(pts, 1e-3)
+    np.testing.assert_allclose(out, pts)  # every point its own voxel, in lexicographic order
+    out = metrics.voxel_downsample(pts, 1.0)
+    np.testing.assert_allclose(out, [(0.2, 0.2, 0.2), (1.2, 0.0, 0.0), (1e9, 1e9, 1e9)])
+    assert tnt_fscore(pts, pts[:3], tau=0.01).recall == 1.0
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_metrics_refuse_non_finite_points_naming_the_cloud(bad):
+    gt = np.random.default_rng(0).uniform(0, 10, (50, 3))
+    data = gt.copy()
+    data[7, 1] = bad
+    with pytest.raises(ValueError, match=r"dtu_evaluate: points has 1 of 50 points with "
+                                         r"non-finite coordinates \(first at row 7"):
+        metrics.dtu_evaluate(data, gt)
+    with pytest.raises(ValueError, match="dtu_evaluate: gt_points has 1 of 50"):
+        metrics.dtu_evaluate(gt, data)
+    with pytest.raises(ValueError, match="tnt_fscore: gt_points has 1 of 50"):
+        tnt_fscore(gt, data, tau=0.1)
+
+
 def test_depth_errors():
     gt = np.array([[100.0, 200.0, 0.0], [300.0, 400.0, 500.0]])
     pred = np.array([[101.0, 195.0, 50.0], [303.0, 400.0, np.nan]])
@@ -273,3 +297,11 @@ def test_read_ply_of_an_empty_cloud_is_empty(tmp_path):
     points, colors = read_ply(tmp_path / "two.ply")
     np.testing.assert_array_equal(points, np.eye(3)[:2])
     np.testing.assert_array_equal(colors, np.full((2, 3), 7))
+
+
+def test_read_ply_of_a_truncated_file_names_it(tmp_path):
+    write_ply(tmp_path / "cut.ply", np.eye(3, dtype=np.float32))
+    data = (tmp_path / "cut.ply").read_bytes()
+    (tmp_path / "cut.ply").write_bytes(data[:-5])
+    with pytest.raises(ValueError, match=f"read_ply: {tmp_path / 'cut.ply'}: expected a PLY"):
+        read_ply(tmp_path / "cut.ply")

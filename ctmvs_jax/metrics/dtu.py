@@ -35,7 +35,7 @@ import numpy as np
 
 from ctmvs_jax.ply import read_ply
 
-from .neighbors import capped_distances, reduce_points_sorted, spatial_order
+from .neighbors import capped_distances, finite_cloud, reduce_points_sorted, spatial_order
 from .report import format_dtu_table
 
 __all__ = ["DTU_TEST_SCANS", "DTUSampleSet", "dtu_ply_name", "load_dtu_sample_set",
@@ -169,8 +169,8 @@ def dtu_evaluate(points, gt_points, obs_mask=None, plane=None, bounding_box=None
       ``n_points`` (input), ``n_reduced``, ``n_data_in_mask``, ``n_acc`` (used for accuracy),
       ``n_gt``, ``n_gt_above_plane``, ``n_comp``.
     """
-    data = np.asarray(points, np.float64).reshape(-1, 3)
-    gt = np.asarray(gt_points, np.float64).reshape(-1, 3)
+    data = finite_cloud(points, "points", "dtu_evaluate")
+    gt = finite_cloud(gt_points, "gt_points", "dtu_evaluate")
     if len(gt) == 0:
         raise ValueError("dtu_evaluate: gt_points is empty")
     n_input = len(data)

@@ -17,8 +17,20 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["build_kdtree", "spatial_order", "query_nearest", "reduce_points",
+__all__ = ["finite_cloud", "build_kdtree", "spatial_order", "query_nearest", "reduce_points",
            "reduce_points_sorted", "nearest_distances", "capped_distances"]
+
+
+def finite_cloud(points, name: str, caller: str) -> np.ndarray:
+    """``points`` as ``[N, 3]`` float64, or ValueError naming ``caller`` and the cloud ``name``
+    if any coordinate is NaN or infinite (the KD-tree would refuse it without saying which)."""
+    cloud = np.asarray(points, np.float64).reshape(-1, 3)
+    bad = ~np.isfinite(cloud).all(axis=1)
+    if bad.any():
+        raise ValueError(f"{caller}: {name} has {int(bad.sum())} of {len(cloud)} points with "
+                         f"non-finite coordinates (first at row {int(np.argmax(bad))}: "
+                         f"{cloud[np.argmax(bad)].tolist()}); expected finite x, y, z")
+    return cloud
 
 
 def build_kdtree(points: np.ndarray) -> cKDTree:

@@ -9,7 +9,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .neighbors import nearest_distances
+from .neighbors import finite_cloud, nearest_distances
 
 __all__ = ["FScore", "voxel_downsample", "tnt_fscore"]
 
@@ -30,8 +30,12 @@ def voxel_downsample(points, voxel_size: float) -> np.ndarray:
         return points
     keys = np.floor((points - points.min(0)) / voxel_size).astype(np.int64)
     dims = keys.max(0) + 1
-    flat = np.ravel_multi_index(keys.T, dims)
-    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    if float(np.prod(dims.astype(np.float64))) < 2.0 ** 62:  # one int64 key per voxel
+        _, inverse, counts = np.unique(np.ravel_multi_index(keys.T, dims), return_inverse=True,
+                                       return_counts=True)
+    else:  # a vast extent (e.g. one stray far point): rows as keys, same (lexicographic) order
+        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
     sums = np.stack([np.bincount(inverse, weights=points[:, k]) for k in range(3)], axis=1)
     return sums / counts[:, None]
 
@@ -47,8 +51,8 @@ def tnt_fscore(points, gt_points, tau: float, transform=None, crop_bbox=None,
     precision = fraction of reconstructed points within ``tau`` of the GT, recall = fraction
     of GT points within ``tau`` of the reconstruction (strict ``<``), F = 2PR / (P + R).
     """
-    src = np.asarray(points, np.float64).reshape(-1, 3)
-    gt = np.asarray(gt_points, np.float64).reshape(-1, 3)
+    src = finite_cloud(points, "points", "tnt_fscore")
+    gt = finite_cloud(gt_points, "gt_points", "tnt_fscore")
     if transform is not None:
         transform = np.asarray(transform, np.float64)
         if transform.shape != (4, 4):
