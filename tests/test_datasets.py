@@ -348,6 +348,25 @@ def test_eval_prefers_images_post_and_errors(data, tmp_path):
         MVSEvalDataset(cfg, scans=["scan99"])
 
 
+def test_eval_and_tnt_read_png_images_of_other_tools(data, tmp_path):
+    root = tmp_path / "eval"
+    shutil.copytree(data["dtu_eval"], root)
+    cfg = eval_config(data, root=str(root))
+    expected = MVSEvalDataset(cfg)[0]
+    for jpg in root.glob("*/images/*.jpg"):
+        cv2.imwrite(str(jpg.with_suffix(".png")), cv2.imread(str(jpg)))
+        jpg.unlink()
+    ds = MVSEvalDataset(cfg)
+    assert ds.validate() > 0
+    np.testing.assert_array_equal(ds[0]["images"], expected["images"])  # PNG: the JPEG's pixels
+    tnt = tmp_path / "tnt"
+    shutil.copytree(data["tnt"], tnt)
+    for jpg in tnt.glob("*/*/images/*.jpg"):
+        jpg.rename(jpg.with_suffix(".PNG"))  # (JPEG bytes: the content decides, not the name)
+    assert TanksAndTemplesDataset(tnt_config(data, root=str(tnt), test_list=str(
+        tnt / "intermediate.txt")))[0]["images"].shape[0] == V
+
+
 @pytest.mark.parametrize("field, value, expected", [
     ("interval_scale", -1.0, "a positive number"), ("interval_scale", 0.0, "a positive number"),
     ("interval_scale", float("nan"), "a positive number"),

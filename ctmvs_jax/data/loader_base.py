@@ -23,7 +23,7 @@ logger = logging.getLogger("ctmvs_jax.data.datasets")
 
 FewViews = Literal["pad", "skip", "shrink"]
 
-__all__ = ["FewViews", "positive_field", "check_image_size",
+__all__ = ["FewViews", "IMAGE_SUFFIXES", "image_file", "positive_field", "check_image_size",
            "intrinsic_quarter", "Meta", "MVSDataset"]
 
 
@@ -33,6 +33,20 @@ def positive_field(value: float, field: str, loader: str) -> float:
     if not (np.isfinite(value) and value > 0):  # (also refuses NaN)
         raise ConfigError(f"{loader}: data.{field}={value!r}: expected a positive number")
     return value
+
+
+# The evaluation layouts name their images ``.jpg``; other tools write the same sets as PNG.
+IMAGE_SUFFIXES = (".jpg", ".png", ".jpeg", ".JPG", ".PNG", ".JPEG")
+
+
+def image_file(folder: Path, stem: str) -> Path:
+    """``folder/{stem}.jpg``, else the first of ``IMAGE_SUFFIXES`` that exists; the ``.jpg``
+    path when none does (so the missing-file error names the layout's name)."""
+    for suffix in IMAGE_SUFFIXES:
+        path = folder / f"{stem}{suffix}"
+        if path.is_file():
+            return path
+    return folder / f"{stem}.jpg"
 
 
 def check_image_size(path: Path, shape: tuple[int, ...], expected: tuple[int, int], what: str) -> None:
