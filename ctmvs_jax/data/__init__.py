@@ -2,7 +2,8 @@
 with exact ground truth, and the input pipeline.
 
 Modules:
-  io          PFM, cam.txt, pair.txt, images, masks, scan lists.
+  io          PFM (from pfm), cam.txt, pair.txt, images, masks, scan lists; errors: the
+              MVSFormatError they raise.
   cameras     camera rigs, projection, depth reprojection, MVSNet view-selection scores.
   samples     the sample layout and its building blocks (stage matrices, pyramids, resizes).
   datasets    DTUTrainDataset, MVSEvalDataset, TanksAndTemplesDataset, BlendedMVSDataset,
