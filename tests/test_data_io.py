@@ -139,6 +139,18 @@ def test_read_cam_matches_the_official_positional_parse(tmp_path):
     assert cam.extrinsic.dtype == np.float32 and cam.intrinsic.dtype == np.float32
 
 
+@pytest.mark.parametrize("encoding", ["utf-8-sig", "utf-16", "utf-16-be"])
+def test_text_files_with_a_byte_order_mark_read_as_without(tmp_path, encoding):
+    """Windows tools write a BOM (Notepad: UTF-8; PowerShell 5's ``>``: UTF-16)."""
+    bom = {"utf-16-be": b"\xfe\xff"}.get(encoding, b"")
+    for name, text in (("c.txt", DTU_CAM), ("pair.txt", "2\n0\n1 1 3.0\n1\n1 0 3.0\n"),
+                       ("list.txt", "scan1\nscan2\n")):
+        (tmp_path / name).write_bytes(bom + text.replace("\n", "\r\n").encode(encoding))
+    assert io.read_cam(tmp_path / "c.txt").depth_fields == (425.0, 2.5)
+    assert io.read_pair(tmp_path / "pair.txt") == [(0, [1], [3.0]), (1, [0], [3.0])]
+    assert io.read_list(tmp_path / "list.txt") == ["scan1", "scan2"]
+
+
 def test_read_cam_tolerates_crlf_and_missing_blank_lines(tmp_path):
     path = tmp_path / "c.txt"
     path.write_text(DTU_CAM.replace("\n\n", "\n").replace("\n", "\r\n"))
@@ -276,6 +288,9 @@ def test_pair_round_trip_and_official_parse(tmp_path):
     ("1\n0\n1 a 3.0\n", 3, "expected integer view ids"),
     ("1\n0\n1 1 3.0\n5\n", 4, "found more"),
     ("2\n0\n1 1 3.0\n1\n2 0 3.0 1 2.0\n", 5, "expected the source views of view 1 to be other views"),
+    ("2\n0\n1 1 3.0\n0\n1 1 3.0\n", 4, "expected each view once as a reference, got view 0 "
+                                       "again \\(first on line 2\\)"),
+    ("2\n0\n1 -1 3.0\n1\n1 0 3.0\n", 3, "expected view ids >= 0"),
 ])
 def test_read_pair_malformed(tmp_path, text, line, message):
     path = tmp_path / "pair.txt"
@@ -360,6 +375,15 @@ def test_jpeg_padded_with_nul_bytes_is_complete(tmp_path):
     assert io.read_image(tmp_path / "pad.jpg").shape == (48, 64, 3)
 
 
+@pytest.mark.parametrize("suffix", [".jpg", ".png"])
+def test_image_with_data_after_its_end_is_complete(tmp_path, suffix):
+    """Phones append data after the JPEG's EOI (motion photos: an MP4); decoders ignore it."""
+    path = tmp_path / f"motion{suffix}"
+    path.write_bytes(_encoded_test_image(suffix) + b"\x00\x00\x00\x18ftypmp42 video...")
+    assert io.read_image(path).shape == (48, 64, 3)
+    assert io.check_image(path) == (48, 64)
+
+
 def test_check_image_catches_corrupt_data_inside_the_stream(tmp_path):
     """Bytes garbled mid-stream (end marker intact): OpenCV returns an image and only warns;
     check_image's strict decode refuses it."""
@@ -403,3 +427,11 @@ def test_list_round_trip_and_empty_list(tmp_path):
     (tmp_path / "e.txt").write_text("\n")
     with pytest.raises(MVSFormatError, match="at least one"):
         io.read_list(tmp_path / "e.txt")
+
+
+def test_read_list_skips_comment_lines(tmp_path):
+    (tmp_path / "l.txt").write_text("# DTU test scans\nscan1\n\n  # scan2 left out\nscan 3\n")
+    assert io.read_list(tmp_path / "l.txt") == ["scan1", "scan 3"]
+    (tmp_path / "c.txt").write_text("# nothing yet\n")
+    with pytest.raises(MVSFormatError, match="at least one"):
+        io.read_list(tmp_path / "c.txt")

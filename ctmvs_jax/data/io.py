@@ -19,19 +19,20 @@
       DEPTH_MIN DEPTH_INTERVAL [DEPTH_NUM [DEPTH_MAX]]
 
   The official loaders read the lines by position (1-4 extrinsic, 7-9 intrinsic, 11 depth); this
-  reader finds the two headers, so trailing blanks, CRLF endings or a missing blank line are
-  accepted, and anything else raises :class:`MVSFormatError` with the file, line and expectation.
+  reader finds the two headers, so trailing blanks, CRLF endings, a byte-order mark or a missing
+  blank line are accepted, and anything else raises :class:`MVSFormatError` with the file, line and expectation.
   The values are checked too (:func:`read_cam`): all finite, and the rules of
   :mod:`ctmvs_jax.data.camera_values` (``R`` a rotation within ``ROTATION_TOLERANCE`` = 1e-3,
   ``K`` invertible with positive focal lengths, a usable depth sweep).
 - **pair.txt**: the number of views, then per view a line with the reference id and a line
-  ``M src_1 score_1 ... src_M score_M`` (a view may not be its own source).
+  ``M src_1 score_1 ... src_M score_M`` (ids >= 0; a view may not be its own source nor be
+  listed twice as a reference).
 - **Images** (``.png``/``.jpg``) as float32 RGB in [0, 1]; **masks** (DTU ``depth_visual_*.png``)
-  as ``value > 10`` (the official threshold on the 8-bit grey value). A JPEG must end with its
-  EOI marker and a PNG with its IEND chunk (a truncated file is an error, not a partly grey
-  image); :func:`check_image` also decodes the whole stream strictly with PIL, which catches
+  as ``value > 10`` (the official threshold on the 8-bit grey value). A JPEG must hold its
+  EOI marker and a PNG its IEND chunk (a truncated file is an error, not a partly grey image;
+  data appended after the end, as phones write, is allowed); :func:`check_image` also decodes the whole stream strictly with PIL, which catches
   corrupt data inside it (OpenCV only prints libjpeg's warning and returns the image).
-- **Scan lists**: one name per line.
+- **Scan lists**: one name per line (``#`` comment lines ignored).
 
 All arrays are numpy; matrices and images are float32.
 """
@@ -51,6 +52,7 @@ import cv2
 import numpy as np
 from PIL import Image
 
+from . import file_bytes
 from .camera_values import ROTATION_TOLERANCE, intrinsic_problem, rotation_problem, sweep_problem
 
 PathLike = Union[str, os.PathLike]
@@ -270,8 +272,7 @@ def read_cam(path: PathLike, *, require_sweep: bool = True) -> Camera:
       FileNotFoundError with the full path if the file does not exist.
     """
     path = require_file(path, "camera file")
-    with open(path, "r", encoding="utf-8", errors="replace") as f:
-        lines = [line.rstrip("\r\n") for line in f]
+    lines = file_bytes.read_lines(path)
     # (lineno, text) of the non-empty lines, 1-based numbering as an editor shows it.
     rows = [(i + 1, line) for i, line in enumerate(lines) if line.strip()]
     pos = 0
@@ -386,11 +387,10 @@ def read_pair(path: PathLike) -> list[Pair]:
     """Read a ``pair.txt``: ``[(ref_view, [src_views...], [scores...]), ...]`` in file order.
 
     Views with an empty source list (``0``) are kept (loaders decide what to do with them); a
-    view listed as its own source is an error.
+    view listed as its own source, twice as a reference, or a negative id is an error.
     """
     path = require_file(path, "pair file")
-    with open(path, "r", encoding="utf-8", errors="replace") as f:
-        rows = [(i + 1, line.strip()) for i, line in enumerate(f) if line.strip()]
+    rows = [(i + 1, line.strip()) for i, line in enumerate(file_bytes.read_lines(path)) if line.strip()]
     if not rows:
         raise MVSFormatError(path, 1, "expected the number of views, found an empty file")
     lineno, text = rows[0]
@@ -404,6 +404,7 @@ def read_pair(path: PathLike) -> list[Pair]:
         raise MVSFormatError(path, last + 1, f"expected {num_views} views (2 lines each), the file "
                                              f"ends after {(len(rows) - 1) // 2} complete views")
     pairs: list[Pair] = []
+    first_line: dict[int, int] = {}  # reference view -> its line
     for k in range(num_views):
         ref_no, ref_text = rows[1 + 2 * k]
         src_no, src_text = rows[2 + 2 * k]
@@ -431,6 +432,13 @@ def read_pair(path: PathLike) -> list[Pair]:
         if ref in srcs:
             raise MVSFormatError(path, src_no, f"expected the source views of view {ref} to be "
                                                f"other views, got view {ref} itself among them")
+        if min([ref] + srcs) < 0:
+            raise MVSFormatError(path, ref_no if ref < 0 else src_no, f"expected view ids >= 0 "
+                                 f"(files are named by id, {{id:08}}), got {min([ref] + srcs)}")
+        if ref in first_line:
+            raise MVSFormatError(path, ref_no, f"expected each view once as a reference, got view "
+                                               f"{ref} again (first on line {first_line[ref]})")
+        first_line[ref] = ref_no
         pairs.append((ref, srcs, scores))
     if len(rows) > 1 + 2 * num_views:
         extra_no, extra = rows[1 + 2 * num_views]
@@ -460,31 +468,18 @@ def write_pair(path: PathLike, pairs: Sequence[tuple[int, Sequence[int], Sequenc
 # Decode like PIL (which the official loaders use): no EXIF rotation.
 _READ_COLOR = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
 _READ_ANY = cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION
-_JPEG_SOI, _JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"  # the last chunk: length 0, type, CRC
 
 
 def _encoded(path: Path, what: str) -> np.ndarray:
-    """The bytes of an image file (``uint8 [N]``), checked to be complete.
-
-    A JPEG must end with its EOI marker (trailing NUL padding allowed), a PNG with its IEND
-    chunk; a truncated file would otherwise decode partly grey with only a warning on stderr.
-    """
+    """The bytes of an image file (``uint8 [N]``), checked to be complete
+    (:func:`ctmvs_jax.data.file_bytes.truncated_image`: a JPEG must hold its EOI marker, a PNG its
+    IEND chunk); a truncated file would otherwise decode partly grey with only a warning."""
     data = np.fromfile(path, dtype=np.uint8)
-    head = data[:8].tobytes()
-    if head.startswith(_JPEG_SOI):
-        end = len(data)
-        while end > 2 and data[end - 1] == 0:
-            end -= 1
-        if data[end - 2:end].tobytes() != _JPEG_EOI:
-            raise MVSFormatError(path, None, f"expected a complete JPEG {what} ending with the EOI "
-                                             f"marker FF D9; the file ({len(data)} bytes) is "
-                                             f"truncated")
-    elif head == _PNG_SIGNATURE:
-        if data[-len(_PNG_IEND):].tobytes() != _PNG_IEND:
-            raise MVSFormatError(path, None, f"expected a complete PNG {what} ending with the IEND "
-                                             f"chunk; the file ({len(data)} bytes) is truncated")
+    kind = file_bytes.truncated_image(data.tobytes())
+    if kind:
+        end = {"JPEG": "the EOI marker FF D9", "PNG": "the IEND chunk"}[kind]
+        raise MVSFormatError(path, None, f"expected a complete {kind} {what} holding {end}; the "
+                                         f"file ({len(data)} bytes) is truncated")
     return data
 
 
@@ -564,10 +559,10 @@ def write_mask(path: PathLike, mask: np.ndarray) -> None:
 # ----------------------------------------------------------------------------------------------
 
 def read_list(path: PathLike) -> list[str]:
-    """Read a scan or scene list: one name per line, blank lines ignored."""
+    """Read a scan or scene list: one name per line; blank lines and ``#`` comments ignored."""
     path = require_file(path, "list file")
-    with open(path, "r", encoding="utf-8") as f:
-        names = [line.strip() for line in f if line.strip()]
+    names = [line.strip() for line in file_bytes.read_lines(path)]
+    names = [name for name in names if name and not name.startswith("#")]
     if not names:
         raise MVSFormatError(path, 1, "expected at least one scan/scene name, found none")
     return names
