@@ -41,7 +41,8 @@ logger = logging.getLogger(__name__)
 
 __all__ = [
     "EVAL_DATASETS", "SUMMARY_NAME", "UNRECORDED_WEIGHTS", "build_eval_dataset", "scan_indices",
-    "scan_views", "infer_scene", "scene_depth_metrics", "fuse_scene", "dtu_scan_number",
+    "scan_views", "infer_scene", "scene_depth_metrics", "compact_pairs", "fuse_scene",
+    "dtu_scan_number",
     "ply_name_for", "evaluate_dtu_scan", "run_evaluation",
 ]
 
@@ -219,6 +220,15 @@ def scene_depth_metrics(scan_dir: str | os.PathLike, gt_root: str | os.PathLike,
     return result
 
 
+def compact_pairs(pairs: Sequence[tuple[int, Sequence[int]]],
+                  views: Sequence[int]) -> list[tuple[int, list[int]]]:
+    """``pairs`` (view ids) restricted to ``views`` (the views with outputs) and renumbered to
+    their positions in ``views``; references left without a source are dropped."""
+    row = {int(v): i for i, v in enumerate(views)}
+    kept = [(row[ref], [row[s] for s in srcs if s in row]) for ref, srcs in pairs if ref in row]
+    return [(ref, srcs) for ref, srcs in kept if srcs]
+
+
 def fuse_scene(scan_dir: str | os.PathLike, pair_path: str | os.PathLike, fusion_config,
                ply_path: str | os.PathLike):
     """Fuse the written outputs of one scan into a coloured cloud, as ``filter_depth``.
@@ -239,15 +249,14 @@ def fuse_scene(scan_dir: str | os.PathLike, pair_path: str | os.PathLike, fusion
     pairs = [(ref, list(srcs)) for ref, srcs, _ in mvs_io.read_pair(pair_path) if len(srcs)]
     if not pairs:
         raise ValueError(f"{Path(pair_path).resolve()}: no view has a source view")
-    outputs = so.load_scene_outputs(scan_dir, 1 + max(max([r] + s) for r, s in pairs))
-    have = set(outputs.views)
-    pairs = [(ref, [s for s in srcs if s in have]) for ref, srcs in pairs if ref in have]
-    pairs = [(ref, srcs) for ref, srcs in pairs if srcs]
+    outputs = so.load_scene_outputs(scan_dir, compact=True)
+    pairs = compact_pairs(pairs, outputs.views)
     if not pairs:
         raise ValueError(f"fuse_scene({scan_dir.resolve()}): no reference view with outputs has "
                          f"a source view with outputs (pairs from {Path(pair_path).resolve()})")
     result = fusion.fuse(outputs.depths, outputs.confidences, outputs.images, outputs.intrinsics,
                          outputs.extrinsics, pairs, method=None, config=fusion_config)
+    result = fusion.relabel_views(result, outputs.views)
     fusion.save_fusion(scan_dir, result, ply_name=os.path.relpath(ply_path, scan_dir))
     return result
 

@@ -185,8 +185,9 @@ def written_views(scan_dir: str | os.PathLike) -> list[int]:
 
 
 class SceneOutputs(NamedTuple):
-    """What was written for one scan, read back (``V`` = highest view id + 1; views without
-    outputs have zero depth and identity cameras).
+    """What was written for one scan, read back. Row ``v`` holds view ``v`` (``V`` = highest view
+    id + 1; views without outputs have zero depth and identity cameras), or, read ``compact``,
+    row ``i`` holds view ``views[i]`` (``V = len(views)``).
 
     Fields: ``views`` (ids with outputs), ``depths`` / ``confidences`` ``[V, H, W]``, ``images``
     ``[V, H, W, 3]`` float in [0, 1], ``intrinsics [V, 3, 3]``, ``extrinsics [V, 4, 4]``.
@@ -200,8 +201,15 @@ class SceneOutputs(NamedTuple):
     extrinsics: np.ndarray
 
 
-def load_scene_outputs(scan_dir: str | os.PathLike, num_views: int | None = None) -> SceneOutputs:
-    """Read ``depth_est``, ``confidence``, ``cams`` and ``images`` of ``scan_dir``."""
+def load_scene_outputs(scan_dir: str | os.PathLike, num_views: int | None = None, *,
+                       compact: bool = False) -> SceneOutputs:
+    """Read ``depth_est``, ``confidence``, ``cams`` and ``images`` of ``scan_dir``.
+
+    Args:
+      num_views: at least this many rows (not ``compact``).
+      compact: one row per written view, in id order: memory follows the number of views, not
+        the highest id (ids such as frame numbers 120, 240, ... or 100000 are valid).
+    """
     scan_dir = Path(scan_dir)
     views = written_views(scan_dir)
     if not views:
@@ -209,25 +217,26 @@ def load_scene_outputs(scan_dir: str | os.PathLike, num_views: int | None = None
                                 f"<view:08>.pfm (run inference first)")
     first = mvs_io.read_pfm(scan_dir / "depth_est" / f"{views[0]:08d}.pfm")[0]
     height, width = first.shape
-    count = max(max(views) + 1, num_views or 0)
+    count = len(views) if compact else max(max(views) + 1, num_views or 0)
+    rows = range(count) if compact else views
     depths = np.zeros((count, height, width), np.float32)
     confidences = np.zeros_like(depths)
     images = np.full((count, height, width, 3), 0.5, np.float32)
     intrinsics = np.tile(np.eye(3, dtype=np.float32), (count, 1, 1))
     extrinsics = np.tile(np.eye(4, dtype=np.float32), (count, 1, 1))
-    for v in views:
+    for row, v in zip(rows, views):
         name = f"{v:08d}"
         depth = mvs_io.read_pfm(scan_dir / "depth_est" / f"{name}.pfm")[0]
         if depth.shape != (height, width):
             raise ValueError(f"{scan_dir.resolve()}: depth maps of different sizes ({views[0]}: "
                              f"{height}x{width}, {v}: {depth.shape[0]}x{depth.shape[1]}); fusion "
                              f"needs one resolution per scan (the loaders' fix_res)")
-        depths[v] = depth
-        confidences[v] = mvs_io.read_pfm(scan_dir / "confidence" / f"{name}.pfm")[0]
-        images[v] = mvs_io.read_image(scan_dir / "images" / f"{name}.jpg")
+        depths[row] = depth
+        confidences[row] = mvs_io.read_pfm(scan_dir / "confidence" / f"{name}.pfm")[0]
+        images[row] = mvs_io.read_image(scan_dir / "images" / f"{name}.jpg")
         # official output folders carry a "0 0 0 0" depth line: the sweep is not needed here
         camera = mvs_io.read_cam(scan_dir / "cams" / f"{name}_cam.txt", require_sweep=False)
-        intrinsics[v], extrinsics[v] = camera.intrinsic, camera.extrinsic
+        intrinsics[row], extrinsics[row] = camera.intrinsic, camera.extrinsic
     return SceneOutputs(views, depths, confidences, images, intrinsics, extrinsics)
 
 

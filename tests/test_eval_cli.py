@@ -15,7 +15,7 @@ from conftest import REPO_ROOT, load_script, small_model_config
 from ctmvs_jax import demo, weights
 from ctmvs_jax.data.cameras import project
 from ctmvs_jax.data import io as mvs_io
-from ctmvs_jax.evaluation import evaluate_dtu_scan, fuse_scene
+from ctmvs_jax.evaluation import compact_pairs, evaluate_dtu_scan, fuse_scene
 from ctmvs_jax.fusion import FusionConfig
 from ctmvs_jax.ply import read_ply
 from ctmvs_jax.scene_outputs import write_pfm_atomic
@@ -124,6 +124,38 @@ def test_fusing_gt_depth_through_the_written_layout_is_accurate(run, data_root, 
     # at this size, ~3 mm per pixel, which bounds the accuracy at ~1.5 mm)
     metrics = evaluate_dtu_scan(tmp_path / "mvsnet001_l3.ply", 1, data_root)
     assert metrics["accuracy"] < 2.0 and metrics["completeness"] < 5.0
+
+
+def test_compact_pairs_renumbers_to_the_views_with_outputs():
+    pairs = [(120, [240, 360, 999]), (240, [999]), (360, [120]), (999, [120])]
+    assert compact_pairs(pairs, [120, 240, 360]) == [(0, [1, 2]), (2, [0])]
+
+
+def test_fusing_views_with_large_sparse_ids(run, data_root, tmp_path):
+    """View ids are file names ({id:08}): frame numbers such as 100000, 101000, ... are valid.
+    Fusion holds one row per view, not per id up to the highest (which needed ~10 GB here), and
+    gives the same cloud under the new names."""
+    out, _ = run
+    config = FusionConfig(method="normal", conf_threshold=0.0, thres_view=1)
+    plain = fuse_scene(out / "scan1", data_root / "scan1" / "pair.txt", config, tmp_path / "a.ply")
+    rename = {v: 100000 + 1000 * v for v in range(VIEWS)}
+    scan = tmp_path / "scan1"
+    for folder, suffix in (("depth_est", ".pfm"), ("confidence", ".pfm"), ("images", ".jpg"),
+                           ("cams", "_cam.txt")):
+        (scan / folder).mkdir(parents=True)
+        for v, new in rename.items():
+            shutil.copy(out / "scan1" / folder / f"{v:08d}{suffix}", scan / folder / f"{new:08d}{suffix}")
+    mvs_io.write_pair(tmp_path / "pair.txt", [
+        (rename[r], [rename[s] for s in srcs], scores)
+        for r, srcs, scores in mvs_io.read_pair(data_root / "scan1" / "pair.txt")])
+    renamed = fuse_scene(scan, tmp_path / "pair.txt", config, tmp_path / "b.ply")
+    np.testing.assert_array_equal(renamed.points, plain.points)
+    np.testing.assert_array_equal(renamed.source_view, [rename[v] for v in plain.source_view])
+    assert renamed.view_masks.shape[0] == VIEWS
+    summary = json.loads((scan / "fusion_summary.json").read_text())
+    assert summary["points_per_view"] == {str(rename[v]): n
+                                          for v, n in plain.summary["points_per_view"].items()}
+    assert (scan / "mask" / "00105000_final.png").is_file()
 
 
 def _cli_args(data_root, out, checkpoint=None, *extra):

@@ -489,6 +489,21 @@ def test_save_fusion_writes_cloud_masks_and_summary(tmp_path, scene):
     assert sum(summary["points_per_view"].values()) == len(result.points)
 
 
+def test_relabel_views_names_compact_rows_by_view_id(tmp_path, scene):
+    result = run_fuse(scene, "normal")
+    ids = [10 * v + 7 for v in range(len(result.view_masks))]
+    named = fusion.relabel_views(result, ids)
+    np.testing.assert_array_equal(named.source_view, np.asarray(ids)[result.source_view])
+    assert named.summary["points_per_view"] == {ids[v]: n
+                                                for v, n in result.summary["points_per_view"].items()}
+    assert named.mask_row(27) == 2 and result.mask_row(2) == 2
+    fusion.save_fusion(tmp_path, named)
+    final = cv2.imread(str(tmp_path / "mask" / "00000027_final.png"), cv2.IMREAD_GRAYSCALE)
+    np.testing.assert_array_equal(final > 127, result.view_masks[2])
+    with pytest.raises(ValueError, match="view ids for"):
+        fusion.relabel_views(result, ids[:-1])
+
+
 def test_pair_file_is_read_by_the_one_pair_reader(tmp_path):
     """Fusion takes its pairs from ``data.io.read_pair`` (scores dropped, views without sources
     skipped by the caller)."""

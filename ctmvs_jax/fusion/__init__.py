@@ -39,11 +39,11 @@ from .consistency import (GeometricCheck, check_geometric_consistency,
                           check_geometric_consistency_multi, depth_to_world, pixel_centers,
                           sample_image, world_to_pixel)
 from .driver import fuse
-from .results import FusionResult, colors_to_uint8
+from .results import FusionResult, colors_to_uint8, relabel_views
 from .save import save_fusion
 
 __all__ = [
     "METHODS", "Method", "FusionConfig", "FusionResult", "GeometricCheck", "fuse", "save_fusion",
     "check_geometric_consistency", "check_geometric_consistency_multi", "depth_to_world",
-    "world_to_pixel", "pixel_centers", "sample_image", "colors_to_uint8",
+    "world_to_pixel", "pixel_centers", "sample_image", "colors_to_uint8", "relabel_views",
 ]

@@ -14,7 +14,7 @@ import numpy as np
 
 from .config import FusionConfig, method_thresholds
 
-__all__ = ["FusionResult", "colors_to_uint8", "assemble"]
+__all__ = ["FusionResult", "colors_to_uint8", "assemble", "relabel_views"]
 
 
 @dataclass
@@ -31,6 +31,8 @@ class FusionResult:
         enough consistent views, before the used-pixel exclusion).
       source_view: ``[P]`` int32, the reference view of each point.
       summary: points per view, method, thresholds, mask ratios (JSON-serialisable).
+      view_ids: the view id of each mask row (None: row ``v`` is view ``v``); see
+        :func:`relabel_views`.
     """
 
     points: np.ndarray
@@ -40,6 +42,11 @@ class FusionResult:
     geo_masks: np.ndarray
     source_view: np.ndarray
     summary: dict = field(default_factory=dict)
+    view_ids: tuple[int, ...] | None = None
+
+    def mask_row(self, view: int) -> int:
+        """The row of the mask arrays that holds ``view``."""
+        return int(view) if self.view_ids is None else self.view_ids.index(int(view))
 
 
 def colors_to_uint8(colors: np.ndarray) -> np.ndarray:
@@ -97,3 +104,19 @@ def assemble(outputs, images: np.ndarray, shape: tuple[int, int, int], config: F
     return FusionResult(points, colors, view_masks, photo_masks, geo_masks, source, summary)
 
 
+
+
+def relabel_views(result: FusionResult, view_ids) -> FusionResult:
+    """``result`` of views fused as rows ``0..V-1`` (compact arrays) with row ``i`` named view
+    ``view_ids[i]``: ``source_view`` and the summary's per-view keys become those ids; the masks
+    stay compact (:meth:`FusionResult.mask_row` finds a view's row)."""
+    ids = tuple(int(v) for v in view_ids)
+    if len(ids) != len(result.view_masks):
+        raise ValueError(f"relabel_views: {len(ids)} view ids for {len(result.view_masks)} mask rows")
+    lookup = np.asarray(ids, np.int32)
+    summary = dict(result.summary)
+    for key in ("points_per_view", "views"):
+        if key in summary:
+            summary[key] = {ids[int(row)]: value for row, value in summary[key].items()}
+    return dataclasses.replace(result, source_view=lookup[result.source_view], summary=summary,
+                               view_ids=ids)

@@ -45,6 +45,7 @@ def save_fusion(out_dir: str | os.PathLike, result: FusionResult, ply_name: str 
         masks = dict(zip(MASK_KINDS, (result.photo_masks, result.geo_masks, result.view_masks)))
         for view in sorted(int(v) for v in result.summary.get("views", {})):
             for kind in MASK_KINDS:
-                _write_mask(os.path.join(mask_dir, f"{view:08d}_{kind}.png"), masks[kind][view])
+                _write_mask(os.path.join(mask_dir, f"{view:08d}_{kind}.png"),
+                            masks[kind][result.mask_row(view)])
     write_json(os.path.join(out_dir, "fusion_summary.json"), dict(result.summary, ply=ply_name))
     return ply_path
