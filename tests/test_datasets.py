@@ -6,6 +6,7 @@ import dataclasses
 import logging
 import shutil
 
+import cv2
 import numpy as np
 import pytest
 
@@ -299,6 +300,31 @@ def test_eval_prefers_images_post_and_errors(data, tmp_path):
         MVSEvalDataset(cfg, scans=[scan])
     with pytest.raises(FileNotFoundError, match=str((root / "scan99" / "pair.txt").resolve())):
         MVSEvalDataset(cfg, scans=["scan99"])
+
+
+@pytest.mark.parametrize("suffix", [".png", ".PNG", ".JPG", ".jpeg"])
+def test_eval_reads_images_other_tools_name_otherwise(data, tmp_path, suffix):
+    """``{vid:08}.jpg`` is the official name; ``.png`` / ``.jpeg`` / upper case where it is
+    absent (the same pixels: a lossless copy of the decoded JPEG)."""
+    root = tmp_path / "eval"
+    shutil.copytree(data["dtu_eval"], root)
+    cfg = eval_config(data, root=str(root))
+    scan = "scan11"
+    expected = MVSEvalDataset(cfg, scans=[scan])[0]["images"]
+    for jpg in sorted((root / scan / "images").glob("*.jpg")):
+        pixels = cv2.imread(str(jpg))
+        jpg.unlink()
+        fmt = ".png" if "p" in suffix.lower() else ".jpg"
+        ok, buf = cv2.imencode(fmt, pixels, [cv2.IMWRITE_JPEG_QUALITY, 100] if fmt == ".jpg" else [])
+        assert ok
+        jpg.with_suffix(suffix).write_bytes(buf.tobytes())
+    ds = MVSEvalDataset(cfg, scans=[scan])
+    assert ds.validate() == V
+    tolerance = 0 if fmt == ".png" else 0.02
+    np.testing.assert_allclose(ds[0]["images"], expected, atol=tolerance)
+    (root / scan / "images" / f"00000001{suffix}").unlink()
+    with pytest.raises(FileNotFoundError, match=r"images/00000001.jpg \(also looked for .jpeg, .png"):
+        ds.validate()
 
 
 @pytest.mark.parametrize("field, value, expected", [

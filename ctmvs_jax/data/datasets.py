@@ -31,7 +31,7 @@ from . import io
 from .io import Camera, MVSFormatError
 from .scene import DTU_NUM_LIGHTS
 from .loader_base import (FewViews, Meta, MVSDataset, check_image_size, intrinsic_quarter,
-                          positive_field)
+                          positive_field, view_image)
 from .samples import (STAGES, depth_hypotheses, nearest_pyramid, prepare_dtu_hr, resize_to,
                       scale_mvs_input, stack_pyramids, stage_proj_matrices)
 
@@ -167,7 +167,8 @@ def _training_sample(images, extr, intr, depth_values, depths, masks) -> dict:
 class MVSEvalDataset(MVSDataset):
     """The DTU evaluation (MVSNet test) / general layout::
 
-        root/{scan}/images/{vid:08}.jpg   (or images_post/, preferred when present)
+        root/{scan}/images/{vid:08}.jpg   (or images_post/, preferred when present; .jpeg,
+                                          .png, any case, where no .jpg exists)
         root/{scan}/cams/{vid:08}_cam.txt (full-resolution intrinsics)
         root/{scan}/pair.txt
 
@@ -220,8 +221,7 @@ class MVSEvalDataset(MVSDataset):
         return self._scan_list(self.config.test_list, ("dtu", "test"))
 
     def _image_path(self, scan: str, vid: int) -> Path:
-        post = self.root / scan / "images_post" / f"{vid:08d}.jpg"
-        return post if post.is_file() else self.root / scan / "images" / f"{vid:08d}.jpg"
+        return view_image((self.root / scan / "images_post", self.root / scan / "images"), vid)
 
     def _cam_path(self, scan: str, vid: int) -> Path:
         return self.root / scan / self.cams_dir / f"{vid:08d}_cam.txt"
@@ -297,7 +297,7 @@ class MVSEvalDataset(MVSDataset):
 class TanksAndTemplesDataset(MVSEvalDataset):
     """Tanks and Temples (intermediate / advanced) in the MVSNet layout::
 
-        root/{intermediate|advanced}/{Scene}/images/{vid:08}.jpg
+        root/{intermediate|advanced}/{Scene}/images/{vid:08}.jpg   (or .jpeg / .png)
         root/{intermediate|advanced}/{Scene}/{cams|cams_1}/{vid:08}_cam.txt
         root/{intermediate|advanced}/{Scene}/pair.txt
 
@@ -339,7 +339,7 @@ class TanksAndTemplesDataset(MVSEvalDataset):
         return self._scan_list(self.config.test_list, ("tnt", self.config.tnt_split))
 
     def _image_path(self, scan: str, vid: int) -> Path:
-        return self.root / scan / "images" / f"{vid:08d}.jpg"
+        return view_image((self.root / scan / "images",), vid)
 
     def _sweep(self, scan: str, cam: Camera) -> tuple[float, float]:
         if self.cams_dir == "cams":

@@ -23,8 +23,12 @@ logger = logging.getLogger("ctmvs_jax.data.datasets")
 
 FewViews = Literal["pad", "skip", "shrink"]
 
-__all__ = ["FewViews", "positive_field", "check_image_size",
+__all__ = ["FewViews", "IMAGE_SUFFIXES", "positive_field", "check_image_size", "view_image",
            "intrinsic_quarter", "Meta", "MVSDataset"]
+
+#: Suffixes of a view's image ``{vid:08}<suffix>``: the official ``.jpg`` first, then what other
+#: tools write (the evaluation layouts; first match wins).
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".JPG", ".JPEG", ".PNG")
 
 
 def positive_field(value: float, field: str, loader: str) -> float:
@@ -40,6 +44,23 @@ def check_image_size(path: Path, shape: tuple[int, ...], expected: tuple[int, in
     if tuple(shape[:2]) != tuple(expected):
         raise MVSFormatError(path, None, f"expected a {expected[0]}x{expected[1]} {what}, got "
                                          f"{shape[0]}x{shape[1]}")
+
+
+def view_image(folders: Sequence[Path], vid: int) -> Path:
+    """The image of view ``vid``: ``{vid:08}`` with the first of :data:`IMAGE_SUFFIXES` that
+    exists, in the first of ``folders`` holding one (e.g. ``images_post`` before ``images``).
+
+    Raises FileNotFoundError naming the official ``.jpg`` path of the last folder and the other
+    suffixes tried.
+    """
+    name = f"{vid:08d}"
+    for folder in folders:
+        for suffix in IMAGE_SUFFIXES:
+            if (folder / (name + suffix)).is_file():
+                return folder / (name + suffix)
+    raise FileNotFoundError(f"missing image: expected {(folders[-1] / (name + '.jpg')).resolve()} "
+                            f"(also looked for {', '.join(IMAGE_SUFFIXES[1:])}"
+                            + (f" and in {folders[0].resolve()}" if len(folders) > 1 else "") + ")")
 
 
 class Meta(NamedTuple):
