@@ -298,8 +298,16 @@ def test_eval_prefers_images_post_and_errors(data, tmp_path):
     (root / scan / "pair.txt").write_text("1\n0\n2 1 5.0\n")
     with pytest.raises(MVSFormatError, match="pair.txt:3: expected 2 \\(view, score\\) pairs"):
         MVSEvalDataset(cfg, scans=[scan])
-    with pytest.raises(FileNotFoundError, match=str((root / "scan99" / "pair.txt").resolve())):
+    with pytest.raises(FileNotFoundError, match=str((root / scan / "pair.txt").resolve())):
+        (root / scan / "pair.txt").unlink()
+        MVSEvalDataset(cfg, scans=[scan])
+    with pytest.raises(FileNotFoundError, match="scan 'scan99' is listed \\(asked for\\) but its "
+                       f"folder is missing: expected {(root / 'scan99').resolve()}"):
         MVSEvalDataset(cfg, scans=["scan99"])
+    # the packaged DTU test list names 22 scans: say how to evaluate the ones there are
+    with pytest.raises(FileNotFoundError, match=r"scan 'scan1' is listed \(in the packaged list "
+                                                r"dtu/test.txt; pass --scans or --scan-list"):
+        MVSEvalDataset(dataclasses.replace(cfg, test_list=None))
 
 
 @pytest.mark.parametrize("suffix", [".png", ".PNG", ".JPG", ".jpeg"])

@@ -226,6 +226,32 @@ def test_cli_errors_name_the_missing_path(data_root, tmp_path, capsys, monkeypat
     assert "FusionConfig" in capsys.readouterr().err
 
 
+def test_resolve_scans_names_a_scene_folder_given_as_the_data_root(data_root, tmp_path):
+    """``--data my_scene/scan1`` (the scene itself) or a general root without scenes: one clear
+    error instead of "no samples"."""
+    import argparse
+    import dataclasses
+
+    from ctmvs_jax.config import DataConfig
+
+    args = argparse.Namespace(scans=None, scan_list=None)
+    general = DataConfig(dataset="general", root=str(data_root))
+    (tmp_path / "scene").mkdir()
+    (tmp_path / "scene" / "pair.txt").write_text("0\n")
+    (tmp_path / "empty").mkdir()
+    assert cli.resolve_scans(args, general) == mvs_io.read_list(data_root / "test.txt")
+    (tmp_path / "listless").mkdir()
+    shutil.copytree(data_root / "scan1", tmp_path / "listless" / "scan1")
+    assert cli.resolve_scans(args, dataclasses.replace(general, root=str(tmp_path / "listless"))
+                             ) == ["scan1"]
+    for kind in ("general", "dtu"):
+        config = dataclasses.replace(general, dataset=kind, root=str(tmp_path / "scene"))
+        with pytest.raises(ValueError, match=f"holds a pair.txt itself.*--data {tmp_path}\\)"):
+            cli.resolve_scans(args, config)
+    with pytest.raises(ValueError, match="no scene folders found: expected <name>/pair.txt"):
+        cli.resolve_scans(args, dataclasses.replace(general, root=str(tmp_path / "empty")))
+
+
 def test_an_unusable_out_is_a_one_line_error(data_root, tmp_path, capsys, monkeypatch):
     a_file = tmp_path / "out.txt"
     a_file.write_text("not a folder")

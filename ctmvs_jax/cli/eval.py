@@ -148,7 +148,9 @@ def build_config(args) -> Config:
 def resolve_scans(args, data_config) -> list[str] | None:
     """``--scans``, ``--scan-list``, ``data.test_list``, ``ROOT/test.txt`` (DTU-eval / general:
     the synthetic layouts write it) or ``ROOT/{data.tnt_split}.txt`` (T&T), every scan folder
-    with a ``pair.txt`` for ``general``; None = the loader's packaged list."""
+    with a ``pair.txt`` for ``general``; None = the loader's packaged list. ``ValueError`` for a
+    ``ROOT`` that is itself a scene folder (holds ``pair.txt``) or a ``general`` root without
+    scene folders."""
     from ctmvs_jax.data import io as mvs_io
 
     if args.scans:
@@ -161,8 +163,17 @@ def resolve_scans(args, data_config) -> list[str] | None:
     listed = root / (f"{data_config.tnt_split}.txt" if data_config.dataset == "tnt" else "test.txt")
     if listed.is_file():
         return mvs_io.read_list(listed)
+    if (root / "pair.txt").is_file():
+        raise ValueError(f"--data {root.resolve()}: holds a pair.txt itself, so it is one scene "
+                         f"folder; pass the folder above it (--data {root.resolve().parent}), "
+                         f"where each scene is a folder <name>/{{images,cams,pair.txt}}")
     if data_config.dataset == "general":
-        return sorted(p.name for p in root.iterdir() if (p / "pair.txt").is_file())
+        scans = sorted(p.name for p in root.iterdir() if (p / "pair.txt").is_file())
+        if not scans:
+            raise ValueError(f"--data {root.resolve()}: no scene folders found: expected "
+                             f"<name>/pair.txt (with <name>/images, <name>/cams) in it, or a "
+                             f"test.txt listing them")
+        return scans
     return None
 
 

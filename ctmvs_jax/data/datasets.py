@@ -213,12 +213,27 @@ class MVSEvalDataset(MVSDataset):
         self.fix_res = fix_res
         self.scans = list(scans) if scans is not None else self._default_scans()
         for scan in self.scans:
+            if not (self.root / scan).is_dir():
+                raise FileNotFoundError(f"{name}: scan {scan!r} is listed "
+                                        f"({self._list_origin(scans)}) but its folder is "
+                                        f"missing: expected {(self.root / scan).resolve()}")
             self._add_views(scan, io.read_pair(self.root / scan / "pair.txt"))
         self._report()
         self._scan_size: dict[str, tuple[int, int]] = {}
 
+    shipped_list = ("dtu", "test")  #: the list shipped for this data set (without test_list)
+
     def _default_scans(self) -> list[str]:
-        return self._scan_list(self.config.test_list, ("dtu", "test"))
+        return self._scan_list(self.config.test_list, self.shipped_list)
+
+    def _list_origin(self, scans) -> str:
+        """Where the scan names came from, for errors."""
+        if scans is not None:
+            return "asked for"
+        if self.config.test_list:
+            return f"in {self.config.test_list}"
+        return (f"in the packaged list {'/'.join(self.shipped_list)}.txt; pass --scans or "
+                f"--scan-list for the scans you have")
 
     def _image_path(self, scan: str, vid: int) -> Path:
         return view_image((self.root / scan / "images_post", self.root / scan / "images"), vid)
@@ -335,8 +350,9 @@ class TanksAndTemplesDataset(MVSEvalDataset):
         super().__init__(config, split, scans=scans, num_views=num_views, fix_res=fix_res,
                          root=root, **kwargs)
 
-    def _default_scans(self) -> list[str]:
-        return self._scan_list(self.config.test_list, ("tnt", self.config.tnt_split))
+    @property
+    def shipped_list(self) -> tuple[str, str]:
+        return ("tnt", self.config.tnt_split)
 
     def _image_path(self, scan: str, vid: int) -> Path:
         return view_image((self.root / scan / "images",), vid)
