@@ -323,7 +323,8 @@ def test_eval_reads_images_other_tools_name_otherwise(data, tmp_path, suffix):
         pixels = cv2.imread(str(jpg))
         jpg.unlink()
         fmt = ".png" if "p" in suffix.lower() else ".jpg"
-        ok, buf = cv2.imencode(fmt, pixels, [cv2.IMWRITE_JPEG_QUALITY, 100] if fmt == ".jpg" else [])
+        quality = [cv2.IMWRITE_JPEG_QUALITY, 100] if fmt == ".jpg" else []
+        ok, buf = cv2.imencode(fmt, pixels, quality)
         assert ok
         jpg.with_suffix(suffix).write_bytes(buf.tobytes())
     ds = MVSEvalDataset(cfg, scans=[scan])
@@ -331,7 +332,8 @@ def test_eval_reads_images_other_tools_name_otherwise(data, tmp_path, suffix):
     tolerance = 0 if fmt == ".png" else 0.02
     np.testing.assert_allclose(ds[0]["images"], expected, atol=tolerance)
     (root / scan / "images" / f"00000001{suffix}").unlink()
-    with pytest.raises(FileNotFoundError, match=r"images/00000001.jpg \(also looked for .jpeg, .png"):
+    with pytest.raises(FileNotFoundError,
+                       match=r"images/00000001.jpg \(also looked for .jpeg, .png"):
         ds.validate()
 
 
@@ -394,6 +396,9 @@ def test_validate_tnt_refuses_a_depth_max_below_the_min(data, tmp_path):
                            ) as err:
             run(TanksAndTemplesDataset(cfg))
         assert str(err.value).startswith(f"{cam_file}: ")
+        # (an MVSNet 'DEPTH_MIN DEPTH_INTERVAL' line in cams_1/: say how the line is read)
+        assert "a 2-field depth line is 'DEPTH_MIN DEPTH_MAX'" in str(err.value)
+        assert "data.tnt_cams=cams" in str(err.value)
 
 
 def test_validate_training_sets_check_their_ground_truth(data, tmp_path):

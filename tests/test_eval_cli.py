@@ -144,7 +144,8 @@ def test_fusing_views_with_large_sparse_ids(run, data_root, tmp_path):
                            ("cams", "_cam.txt")):
         (scan / folder).mkdir(parents=True)
         for v, new in rename.items():
-            shutil.copy(out / "scan1" / folder / f"{v:08d}{suffix}", scan / folder / f"{new:08d}{suffix}")
+            shutil.copy(out / "scan1" / folder / f"{v:08d}{suffix}",
+                        scan / folder / f"{new:08d}{suffix}")
     mvs_io.write_pair(tmp_path / "pair.txt", [
         (rename[r], [rename[s] for s in srcs], scores)
         for r, srcs, scores in mvs_io.read_pair(data_root / "scan1" / "pair.txt")])

@@ -494,8 +494,8 @@ def test_relabel_views_names_compact_rows_by_view_id(tmp_path, scene):
     ids = [10 * v + 7 for v in range(len(result.view_masks))]
     named = fusion.relabel_views(result, ids)
     np.testing.assert_array_equal(named.source_view, np.asarray(ids)[result.source_view])
-    assert named.summary["points_per_view"] == {ids[v]: n
-                                                for v, n in result.summary["points_per_view"].items()}
+    per_view = result.summary["points_per_view"]
+    assert named.summary["points_per_view"] == {ids[v]: n for v, n in per_view.items()}
     assert named.mask_row(27) == 2 and result.mask_row(2) == 2
     fusion.save_fusion(tmp_path, named)
     final = cv2.imread(str(tmp_path / "mask" / "00000027_final.png"), cv2.IMREAD_GRAYSCALE)

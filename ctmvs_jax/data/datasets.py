@@ -261,8 +261,13 @@ class MVSEvalDataset(MVSDataset):
         if not (np.isfinite(interval) and interval > 0):
             raise MVSFormatError(path, None, f"expected a depth sweep with a positive interval, got "
                                              f"{interval:g} from the depth line {cam.depth_fields} "
-                                             f"({type(self).__name__}, num_depth={self.num_depth})")
+                                             f"({type(self).__name__}, num_depth={self.num_depth})"
+                                             + self._sweep_hint(cam))
         return depth_min, interval
+
+    def _sweep_hint(self, cam: Camera) -> str:
+        """What else a depth line that gives no sweep may mean (appended to the error)."""
+        return ""
 
     def _check_view(self, scan: str, light: int | None, vid: int) -> None:
         io.check_image(self._image_path(scan, vid))
@@ -367,6 +372,14 @@ class TanksAndTemplesDataset(MVSEvalDataset):
         else:  # TransMVSNet's cams_1: "depth_min depth_max"
             depth_max = cam.depth_interval
         return cam.depth_min, (depth_max - cam.depth_min) / self.num_depth
+
+    def _sweep_hint(self, cam: Camera) -> str:
+        if self.cams_dir != "cams_1" or len(cam.depth_fields) != 2:
+            return ""
+        return (f"; in {self.cams_dir}/ a 2-field depth line is 'DEPTH_MIN DEPTH_MAX' "
+                f"(TransMVSNet's tnt_eval), so DEPTH_MAX {cam.depth_interval:g} <= DEPTH_MIN "
+                f"{cam.depth_min:g}; cams whose 2nd field is the interval go in cams/ "
+                f"(data.tnt_cams=cams)")
 
 
 # ----------------------------------------------------------------------------------------------

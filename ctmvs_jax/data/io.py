@@ -20,8 +20,8 @@
 
   The official loaders read the lines by position (1-4 extrinsic, 7-9 intrinsic, 11 depth); this
   reader finds the two headers, so trailing blanks, CRLF endings, a byte-order mark or a missing
-  blank line are accepted, and anything else raises :class:`MVSFormatError` with the file, line and expectation.
-  The values are checked too (:func:`read_cam`): all finite, and the rules of
+  blank line are accepted, and anything else raises :class:`MVSFormatError` with the file, line
+  and expectation. The values are checked too (:func:`read_cam`): all finite, and the rules of
   :mod:`ctmvs_jax.data.camera_values` (``R`` a rotation within ``ROTATION_TOLERANCE`` = 1e-3,
   ``K`` invertible with positive focal lengths, a usable depth sweep).
 - **pair.txt**: the number of views, then per view a line with the reference id and a line
@@ -30,8 +30,9 @@
 - **Images** (``.png``/``.jpg``) as float32 RGB in [0, 1]; **masks** (DTU ``depth_visual_*.png``)
   as ``value > 10`` (the official threshold on the 8-bit grey value). A JPEG must hold its
   EOI marker and a PNG its IEND chunk (a truncated file is an error, not a partly grey image;
-  data appended after the end, as phones write, is allowed); :func:`check_image` also decodes the whole stream strictly with PIL, which catches
-  corrupt data inside it (OpenCV only prints libjpeg's warning and returns the image).
+  data appended after the end, as phones write, is allowed); :func:`check_image` also decodes
+  the whole stream strictly with PIL, which catches corrupt data inside it (OpenCV only prints
+  libjpeg's warning and returns the image).
 - **Scan lists**: one name per line (``#`` comment lines ignored).
 
 All arrays are numpy; matrices and images are float32.
@@ -390,7 +391,8 @@ def read_pair(path: PathLike) -> list[Pair]:
     view listed as its own source, twice as a reference, or a negative id is an error.
     """
     path = require_file(path, "pair file")
-    rows = [(i + 1, line.strip()) for i, line in enumerate(file_bytes.read_lines(path)) if line.strip()]
+    lines = file_bytes.read_lines(path)
+    rows = [(i + 1, line.strip()) for i, line in enumerate(lines) if line.strip()]
     if not rows:
         raise MVSFormatError(path, 1, "expected the number of views, found an empty file")
     lineno, text = rows[0]

@@ -112,7 +112,8 @@ def relabel_views(result: FusionResult, view_ids) -> FusionResult:
     stay compact (:meth:`FusionResult.mask_row` finds a view's row)."""
     ids = tuple(int(v) for v in view_ids)
     if len(ids) != len(result.view_masks):
-        raise ValueError(f"relabel_views: {len(ids)} view ids for {len(result.view_masks)} mask rows")
+        raise ValueError(f"relabel_views: {len(ids)} view ids for {len(result.view_masks)} mask "
+                         f"rows")
     lookup = np.asarray(ids, np.int32)
     summary = dict(result.summary)
     for key in ("points_per_view", "views"):
