@@ -337,6 +337,23 @@ def test_eval_reads_images_other_tools_name_otherwise(data, tmp_path, suffix):
         ds.validate()
 
 
+def test_eval_image_too_small_for_the_network_names_the_file(data, tmp_path):
+    """A 30x400 strip floors to 0 rows: refused by validate (before compiling) and by the
+    sample, naming the image and data.max_h x max_w."""
+    root = tmp_path / "eval"
+    shutil.copytree(data["dtu_eval"], root)
+    cfg = eval_config(data, root=str(root), max_h=H, max_w=W)
+    image = root / "scan11" / "images" / "00000000.jpg"
+    io.write_image(image, np.zeros((30, 400, 3), np.uint8))
+    ds = MVSEvalDataset(cfg, scans=["scan11"])
+    index = next(i for i, m in enumerate(ds.metas) if m.view_ids[0] == 0)
+    for run in (ds.validate, lambda: ds[index]):
+        with pytest.raises(MVSFormatError, match=r"fits data.max_h x max_w = 128x160 .* a 30x400 "
+                                                  r"image would be resized to 0x160") as err:
+            run()
+        assert str(err.value).startswith(f"{image}: ")
+
+
 @pytest.mark.parametrize("field, value, expected", [
     ("interval_scale", -1.0, "a positive number"), ("interval_scale", 0.0, "a positive number"),
     ("interval_scale", float("nan"), "a positive number"),

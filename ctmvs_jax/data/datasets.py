@@ -33,7 +33,7 @@ from .scene import DTU_NUM_LIGHTS
 from .loader_base import (FewViews, Meta, MVSDataset, check_image_size, intrinsic_quarter,
                           positive_field, view_image)
 from .samples import (STAGES, depth_hypotheses, nearest_pyramid, prepare_dtu_hr, resize_to,
-                      scale_mvs_input, stack_pyramids, stage_proj_matrices)
+                      scaled_size, stack_pyramids, stage_proj_matrices)
 
 __all__ = ["FewViews", "Meta", "MVSDataset", "DTUTrainDataset", "MVSEvalDataset",
            "TanksAndTemplesDataset", "BlendedMVSDataset", "build_dataset", "DATASETS"]
@@ -270,8 +270,17 @@ class MVSEvalDataset(MVSDataset):
         return ""
 
     def _check_view(self, scan: str, light: int | None, vid: int) -> None:
-        io.check_image(self._image_path(scan, vid))
+        path = self._image_path(scan, vid)
+        self._scaled_size(path, io.check_image(path))
         self._reference_sweep(scan, vid)
+
+    def _scaled_size(self, path: Path, size: tuple[int, ...]) -> tuple[int, int]:
+        """:func:`~ctmvs_jax.data.samples.scaled_size` of the image at ``path`` of ``size``
+        ``(H, W, ...)``; MVSFormatError naming it where no usable size results."""
+        try:
+            return scaled_size(size[0], size[1], self.max_h, self.max_w)
+        except ValueError as err:
+            raise MVSFormatError(path, None, str(err)) from None
 
     def _target_size(self, scan: str, ref_size: tuple[int, int]) -> tuple[int, int]:
         if not self.fix_res:
@@ -281,9 +290,7 @@ class MVSEvalDataset(MVSDataset):
             path = io.require_file(self._image_path(scan, first.view_ids[0]), "image")
             with Image.open(path) as im:
                 w, h = im.size
-            probe, _ = scale_mvs_input(np.zeros((h, w), np.uint8), np.eye(3, dtype=np.float32),
-                                       self.max_w, self.max_h)
-            self._scan_size[scan] = probe.shape[:2]
+            self._scan_size[scan] = self._scaled_size(path, (h, w))
         return self._scan_size[scan]
 
     def _load(self, meta: Meta) -> dict:
@@ -291,13 +298,14 @@ class MVSEvalDataset(MVSDataset):
         images, extr, intr = [], [], []
         depth_values, image_size, target = None, None, None
         for i, vid in enumerate(view_ids):
-            img = io.read_image(self._image_path(scan, vid))
+            img = io.read_image(path := self._image_path(scan, vid))
             cam = self._camera(self._cam_path(scan, vid))
             if i == 0:
                 image_size = img.shape[:2]
                 depth_min, interval = self._reference_sweep(scan, vid)
                 depth_values = depth_hypotheses(depth_min, interval, self.num_depth, half_open_end=True)
-            img, k = scale_mvs_input(img, intrinsic_quarter(cam.intrinsic), self.max_w, self.max_h)
+            img, k = resize_to(img, intrinsic_quarter(cam.intrinsic),
+                               *self._scaled_size(path, img.shape))
             if i == 0:
                 target = self._target_size(scan, img.shape[:2])
             img, k = resize_to(img, k, *target)

@@ -23,7 +23,7 @@ STAGES = ("stage1", "stage2", "stage3")
 STAGE_SCALE = {"stage1": 4, "stage2": 2, "stage3": 1}  # image size / stage size
 
 __all__ = ["STAGES", "STAGE_SCALE", "stage_proj_matrices", "nearest_pyramid", "depth_hypotheses",
-           "scale_mvs_input", "resize_to", "prepare_dtu_hr", "stack_pyramids"]
+           "scaled_size", "scale_mvs_input", "resize_to", "prepare_dtu_hr", "stack_pyramids"]
 
 
 def stage_proj_matrices(extrinsics: np.ndarray, intrinsics_stage1: np.ndarray) -> dict[str, np.ndarray]:
@@ -82,12 +82,9 @@ def depth_hypotheses(depth_min: float, interval: float, num_depth: int,
     return values
 
 
-def scale_mvs_input(image: np.ndarray, intrinsic: np.ndarray, max_w: int, max_h: int,
-                    base: int = 32) -> tuple[np.ndarray, np.ndarray]:
-    """The evaluation resize (``general_eval.scale_mvs_input``): fit in ``max_h x max_w`` keeping
-    the aspect ratio, floor both sides to multiples of ``base``, ``cv2.resize`` (bilinear), and
-    scale row 0 / row 1 of ``intrinsic`` by the width / height ratios."""
-    h, w = image.shape[:2]
+def scaled_size(h: int, w: int, max_h: int, max_w: int, base: int = 32) -> tuple[int, int]:
+    """``(height, width)`` :func:`scale_mvs_input` gives an ``h x w`` image; ValueError when a
+    side would be below ``base``."""
     if h > max_h or w > max_w:
         scale = 1.0 * max_h / h
         if scale * w > max_w:
@@ -96,9 +93,20 @@ def scale_mvs_input(image: np.ndarray, intrinsic: np.ndarray, max_w: int, max_h:
     else:
         new_w, new_h = 1.0 * w // base * base, 1.0 * h // base * base
     if new_w < base or new_h < base:
-        raise ValueError(f"scale_mvs_input: a {h}x{w} image bounded by {max_h}x{max_w} would be "
-                         f"resized to {int(new_h)}x{int(new_w)} (sides must be >= {base})")
-    return resize_to(image, intrinsic, int(new_h), int(new_w))
+        raise ValueError(f"expected an image that fits data.max_h x max_w = {max_h}x{max_w} with "
+                         f"sides >= {base} after flooring to multiples of {base}; a {h}x{w} image "
+                         f"would be resized to {int(new_h)}x{int(new_w)}")
+    return int(new_h), int(new_w)
+
+
+def scale_mvs_input(image: np.ndarray, intrinsic: np.ndarray, max_w: int, max_h: int,
+                    base: int = 32) -> tuple[np.ndarray, np.ndarray]:
+    """The evaluation resize (``general_eval.scale_mvs_input``): fit in ``max_h x max_w`` keeping
+    the aspect ratio, floor both sides to multiples of ``base`` (:func:`scaled_size`),
+    ``cv2.resize`` (bilinear), and scale row 0 / row 1 of ``intrinsic`` by the width / height
+    ratios."""
+    h, w = image.shape[:2]
+    return resize_to(image, intrinsic, *scaled_size(h, w, max_h, max_w, base))
 
 
 def resize_to(image: np.ndarray, intrinsic: np.ndarray, height: int, width: int):
