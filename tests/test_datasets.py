@@ -477,6 +477,18 @@ def test_tnt_fix_res_and_bad_options(data):
     assert shapes == {(96, 96)}
     with pytest.raises(ValueError, match="tnt_cams.*'cams' or 'cams_1'"):
         TanksAndTemplesDataset(tnt_config(data, cams="cams_2"))
+
+
+def test_tnt_missing_camera_folder_names_the_other_one(data, tmp_path):
+    root = tmp_path / "tnt"
+    shutil.copytree(data["tnt"], root)
+    scene = io.read_list(data["tnt"] / "intermediate.txt")[0]
+    shutil.rmtree(root / "intermediate" / scene / "cams_1")
+    with pytest.raises(FileNotFoundError, match=r"missing camera folder: expected .*/cams_1 "
+                                                r"\(data.tnt_cams=cams_1\); cams/ exists: "
+                                                r"data.tnt_cams=cams reads it"):
+        TanksAndTemplesDataset(tnt_config(data, root=str(root)))
+    assert len(TanksAndTemplesDataset(tnt_config(data, cams="cams", root=str(root)))) > 0
     assert isinstance(build_dataset(tnt_config(data), "test"), TanksAndTemplesDataset)
 
 

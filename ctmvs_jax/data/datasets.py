@@ -362,6 +362,14 @@ class TanksAndTemplesDataset(MVSEvalDataset):
         root = base / config.tnt_split if (base / config.tnt_split).is_dir() else base
         super().__init__(config, split, scans=scans, num_views=num_views, fix_res=fix_res,
                          root=root, **kwargs)
+        other = {"cams": "cams_1", "cams_1": "cams"}[self.cams_dir]
+        for scan in self.scans:
+            if not (self.root / scan / self.cams_dir).is_dir():
+                hint = (f"; {other}/ exists: data.tnt_cams={other} reads it"
+                        if (self.root / scan / other).is_dir() else "")
+                raise FileNotFoundError(f"TanksAndTemplesDataset: missing camera folder: expected "
+                                        f"{(self.root / scan / self.cams_dir).resolve()} "
+                                        f"(data.tnt_cams={self.cams_dir}){hint}")
 
     @property
     def shipped_list(self) -> tuple[str, str]:
