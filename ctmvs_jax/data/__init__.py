@@ -3,6 +3,7 @@ with exact ground truth, and the input pipeline.
 
 Modules:
   io          PFM, cam.txt, pair.txt, images, masks, scan lists.
+  file_bytes  io's byte-level helpers: byte-order marks, where a JPEG / PNG stream ends.
   cameras     camera rigs, projection, depth reprojection, MVSNet view-selection scores.
   samples     the sample layout and its building blocks (stage matrices, pyramids, resizes).
   datasets    DTUTrainDataset, MVSEvalDataset, TanksAndTemplesDataset, BlendedMVSDataset,
