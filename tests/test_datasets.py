@@ -344,21 +344,63 @@ def test_eval_prefers_images_post_and_errors(data, tmp_path):
     (root / scan / "pair.txt").write_text("1\n0\n2 1 5.0\n")
     with pytest.raises(MVSFormatError, match="pair.txt:3: expected 2 \\(view, score\\) pairs"):
         MVSEvalDataset(cfg, scans=[scan])
-    with pytest.raises(FileNotFoundError, match=str((root / "scan99" / "pair.txt").resolve())):
+    with pytest.raises(FileNotFoundError, match=str((root / scan / "pair.txt").resolve())):
+        (root / scan / "pair.txt").unlink()
+        MVSEvalDataset(cfg, scans=[scan])
+    with pytest.raises(FileNotFoundError, match="scan 'scan99' is listed \\(asked for\\) but its "
+                       f"folder is missing: expected {(root / 'scan99').resolve()}"):
         MVSEvalDataset(cfg, scans=["scan99"])
+    # the packaged DTU test list names 22 scans: say how to evaluate the ones there are
+    with pytest.raises(FileNotFoundError, match=r"scan 'scan1' is listed \(in the packaged list "
+                                                r"dtu/test.txt; pass --scans or --scan-list"):
+        MVSEvalDataset(dataclasses.replace(cfg, test_list=None))
 
 
-def test_eval_and_tnt_read_png_images_of_other_tools(data, tmp_path):
+@pytest.mark.parametrize("suffix", [".png", ".PNG", ".JPG", ".jpeg"])
+def test_eval_reads_images_other_tools_name_otherwise(data, tmp_path, suffix):
+    """``{vid:08}.jpg`` is the official name; ``.png`` / ``.jpeg`` / upper case where it is
+    absent (the same pixels: a lossless copy of the decoded JPEG)."""
     root = tmp_path / "eval"
     shutil.copytree(data["dtu_eval"], root)
     cfg = eval_config(data, root=str(root))
-    expected = MVSEvalDataset(cfg)[0]
-    for jpg in root.glob("*/images/*.jpg"):
-        cv2.imwrite(str(jpg.with_suffix(".png")), cv2.imread(str(jpg)))
+    scan = "scan11"
+    expected = MVSEvalDataset(cfg, scans=[scan])[0]["images"]
+    for jpg in sorted((root / scan / "images").glob("*.jpg")):
+        pixels = cv2.imread(str(jpg))
         jpg.unlink()
-    ds = MVSEvalDataset(cfg)
-    assert ds.validate() > 0
-    np.testing.assert_array_equal(ds[0]["images"], expected["images"])  # PNG: the JPEG's pixels
+        fmt = ".png" if "p" in suffix.lower() else ".jpg"
+        quality = [cv2.IMWRITE_JPEG_QUALITY, 100] if fmt == ".jpg" else []
+        ok, buf = cv2.imencode(fmt, pixels, quality)
+        assert ok
+        jpg.with_suffix(suffix).write_bytes(buf.tobytes())
+    ds = MVSEvalDataset(cfg, scans=[scan])
+    assert ds.validate() == V
+    tolerance = 0 if fmt == ".png" else 0.02
+    np.testing.assert_allclose(ds[0]["images"], expected, atol=tolerance)
+    (root / scan / "images" / f"00000001{suffix}").unlink()
+    with pytest.raises(FileNotFoundError,
+                       match=r"images/00000001.jpg \(also looked for .jpeg, .png"):
+        ds.validate()
+
+
+def test_eval_image_too_small_for_the_network_names_the_file(data, tmp_path):
+    """A 30x400 strip floors to 0 rows: refused by validate (before compiling) and by the
+    sample, naming the image and data.max_h x max_w."""
+    root = tmp_path / "eval"
+    shutil.copytree(data["dtu_eval"], root)
+    cfg = eval_config(data, root=str(root), max_h=H, max_w=W)
+    image = root / "scan11" / "images" / "00000000.jpg"
+    io.write_image(image, np.zeros((30, 400, 3), np.uint8))
+    ds = MVSEvalDataset(cfg, scans=["scan11"])
+    index = next(i for i, m in enumerate(ds.metas) if m.view_ids[0] == 0)
+    for run in (ds.validate, lambda: ds[index]):
+        with pytest.raises(MVSFormatError, match=r"fits data.max_h x max_w = 128x160 .* a 30x400 "
+                                                  r"image would be resized to 0x160") as err:
+            run()
+        assert str(err.value).startswith(f"{image}: ")
+
+
+def test_tnt_reads_images_other_tools_name_otherwise(data, tmp_path):
     tnt = tmp_path / "tnt"
     shutil.copytree(data["tnt"], tnt)
     for jpg in tnt.glob("*/*/images/*.jpg"):
@@ -426,6 +468,9 @@ def test_validate_tnt_refuses_a_depth_max_below_the_min(data, tmp_path):
                            ) as err:
             run(TanksAndTemplesDataset(cfg))
         assert str(err.value).startswith(f"{cam_file}: ")
+        # (an MVSNet 'DEPTH_MIN DEPTH_INTERVAL' line in cams_1/: say how the line is read)
+        assert "a 2-field depth line is 'DEPTH_MIN DEPTH_MAX'" in str(err.value)
+        assert "data.tnt_cams=cams" in str(err.value)
 
 
 def test_validate_training_sets_check_their_ground_truth(data, tmp_path):
@@ -487,6 +532,18 @@ def test_tnt_fix_res_and_bad_options(data):
     assert shapes == {(96, 96)}
     with pytest.raises(ValueError, match="tnt_cams.*'cams' or 'cams_1'"):
         TanksAndTemplesDataset(tnt_config(data, cams="cams_2"))
+
+
+def test_tnt_missing_camera_folder_names_the_other_one(data, tmp_path):
+    root = tmp_path / "tnt"
+    shutil.copytree(data["tnt"], root)
+    scene = io.read_list(data["tnt"] / "intermediate.txt")[0]
+    shutil.rmtree(root / "intermediate" / scene / "cams_1")
+    with pytest.raises(FileNotFoundError, match=r"missing camera folder: expected .*/cams_1 "
+                                                r"\(data.tnt_cams=cams_1\); cams/ exists: "
+                                                r"data.tnt_cams=cams reads it"):
+        TanksAndTemplesDataset(tnt_config(data, root=str(root)))
+    assert len(TanksAndTemplesDataset(tnt_config(data, cams="cams", root=str(root)))) > 0
     assert isinstance(build_dataset(tnt_config(data), "test"), TanksAndTemplesDataset)
 
 

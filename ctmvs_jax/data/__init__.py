@@ -4,6 +4,7 @@ with exact ground truth, and the input pipeline.
 Modules:
   io          PFM (from pfm), cam.txt, pair.txt, images, masks, scan lists; errors: the
               MVSFormatError they raise.
+  file_bytes  io's byte-level helpers: byte-order marks, where a JPEG / PNG stream ends.
   cameras     camera rigs, projection, depth reprojection, MVSNet view-selection scores.
   samples     the sample layout and its building blocks (stage matrices, pyramids, resizes).
   datasets    DTUTrainDataset, MVSEvalDataset, TanksAndTemplesDataset, BlendedMVSDataset,

@@ -30,10 +30,10 @@ from ..config import DataConfig
 from . import io
 from .io import Camera, MVSFormatError
 from .scene import DTU_NUM_LIGHTS
-from .loader_base import (FewViews, Meta, MVSDataset, check_image_size, image_file,
-                          intrinsic_quarter, positive_field)
+from .loader_base import (FewViews, Meta, MVSDataset, check_image_size, intrinsic_quarter,
+                          positive_field, view_image)
 from .samples import (STAGES, depth_hypotheses, finite_ground_truth, nearest_pyramid,
-                      prepare_dtu_hr, resize_to, scale_mvs_input, stack_pyramids,
+                      prepare_dtu_hr, resize_to, scaled_size, stack_pyramids,
                       stage_proj_matrices)
 
 __all__ = ["FewViews", "Meta", "MVSDataset", "DTUTrainDataset", "MVSEvalDataset",
@@ -187,7 +187,8 @@ def _training_sample(images, extr, intr, depth_values, depths, masks) -> dict:
 class MVSEvalDataset(MVSDataset):
     """The DTU evaluation (MVSNet test) / general layout::
 
-        root/{scan}/images/{vid:08}.jpg   (or images_post/, preferred when present; or .png)
+        root/{scan}/images/{vid:08}.jpg   (or images_post/, preferred when present; .jpeg,
+                                          .png, any case, where no .jpg exists)
         root/{scan}/cams/{vid:08}_cam.txt (full-resolution intrinsics)
         root/{scan}/pair.txt
 
@@ -232,16 +233,30 @@ class MVSEvalDataset(MVSDataset):
         self.fix_res = fix_res
         self.scans = list(scans) if scans is not None else self._default_scans()
         for scan in self.scans:
+            if not (self.root / scan).is_dir():
+                raise FileNotFoundError(f"{name}: scan {scan!r} is listed "
+                                        f"({self._list_origin(scans)}) but its folder is "
+                                        f"missing: expected {(self.root / scan).resolve()}")
             self._add_views(scan, io.read_pair(self.root / scan / "pair.txt"))
         self._report()
         self._scan_size: dict[str, tuple[int, int]] = {}
 
+    shipped_list = ("dtu", "test")  #: the list shipped for this data set (without test_list)
+
     def _default_scans(self) -> list[str]:
-        return self._scan_list(self.config.test_list, ("dtu", "test"))
+        return self._scan_list(self.config.test_list, self.shipped_list)
+
+    def _list_origin(self, scans) -> str:
+        """Where the scan names came from, for errors."""
+        if scans is not None:
+            return "asked for"
+        if self.config.test_list:
+            return f"in {self.config.test_list}"
+        return (f"in the packaged list {'/'.join(self.shipped_list)}.txt; pass --scans or "
+                f"--scan-list for the scans you have")
 
     def _image_path(self, scan: str, vid: int) -> Path:
-        post = image_file(self.root / scan / "images_post", f"{vid:08d}")
-        return post if post.is_file() else image_file(self.root / scan / "images", f"{vid:08d}")
+        return view_image((self.root / scan / "images_post", self.root / scan / "images"), vid)
 
     def _cam_path(self, scan: str, vid: int) -> Path:
         return self.root / scan / self.cams_dir / f"{vid:08d}_cam.txt"
@@ -266,12 +281,26 @@ class MVSEvalDataset(MVSDataset):
         if not (np.isfinite(interval) and interval > 0):
             raise MVSFormatError(path, None, f"expected a depth sweep with a positive interval, got "
                                              f"{interval:g} from the depth line {cam.depth_fields} "
-                                             f"({type(self).__name__}, num_depth={self.num_depth})")
+                                             f"({type(self).__name__}, num_depth={self.num_depth})"
+                                             + self._sweep_hint(cam))
         return depth_min, interval
 
+    def _sweep_hint(self, cam: Camera) -> str:
+        """What else a depth line that gives no sweep may mean (appended to the error)."""
+        return ""
+
     def _check_view(self, scan: str, light: int | None, vid: int) -> None:
-        io.check_image(self._image_path(scan, vid))
+        path = self._image_path(scan, vid)
+        self._scaled_size(path, io.check_image(path))
         self._reference_sweep(scan, vid)
+
+    def _scaled_size(self, path: Path, size: tuple[int, ...]) -> tuple[int, int]:
+        """:func:`~ctmvs_jax.data.samples.scaled_size` of the image at ``path`` of ``size``
+        ``(H, W, ...)``; MVSFormatError naming it where no usable size results."""
+        try:
+            return scaled_size(size[0], size[1], self.max_h, self.max_w)
+        except ValueError as err:
+            raise MVSFormatError(path, None, str(err)) from None
 
     def _target_size(self, scan: str, ref_size: tuple[int, int]) -> tuple[int, int]:
         if not self.fix_res:
@@ -281,9 +310,7 @@ class MVSEvalDataset(MVSDataset):
             path = io.require_file(self._image_path(scan, first.view_ids[0]), "image")
             with Image.open(path) as im:
                 w, h = im.size
-            probe, _ = scale_mvs_input(np.zeros((h, w), np.uint8), np.eye(3, dtype=np.float32),
-                                       self.max_w, self.max_h)
-            self._scan_size[scan] = probe.shape[:2]
+            self._scan_size[scan] = self._scaled_size(path, (h, w))
         return self._scan_size[scan]
 
     def _load(self, meta: Meta) -> dict:
@@ -291,13 +318,14 @@ class MVSEvalDataset(MVSDataset):
         images, extr, intr = [], [], []
         depth_values, image_size, target = None, None, None
         for i, vid in enumerate(view_ids):
-            img = io.read_image(self._image_path(scan, vid))
+            img = io.read_image(path := self._image_path(scan, vid))
             cam = self._camera(self._cam_path(scan, vid))
             if i == 0:
                 image_size = img.shape[:2]
                 depth_min, interval = self._reference_sweep(scan, vid)
                 depth_values = depth_hypotheses(depth_min, interval, self.num_depth, half_open_end=True)
-            img, k = scale_mvs_input(img, intrinsic_quarter(cam.intrinsic), self.max_w, self.max_h)
+            img, k = resize_to(img, intrinsic_quarter(cam.intrinsic),
+                               *self._scaled_size(path, img.shape))
             if i == 0:
                 target = self._target_size(scan, img.shape[:2])
             img, k = resize_to(img, k, *target)
@@ -317,7 +345,7 @@ class MVSEvalDataset(MVSDataset):
 class TanksAndTemplesDataset(MVSEvalDataset):
     """Tanks and Temples (intermediate / advanced) in the MVSNet layout::
 
-        root/{intermediate|advanced}/{Scene}/images/{vid:08}.jpg  (or .png)
+        root/{intermediate|advanced}/{Scene}/images/{vid:08}.jpg   (or .jpeg / .png)
         root/{intermediate|advanced}/{Scene}/{cams|cams_1}/{vid:08}_cam.txt
         root/{intermediate|advanced}/{Scene}/pair.txt
 
@@ -354,12 +382,21 @@ class TanksAndTemplesDataset(MVSEvalDataset):
         root = base / config.tnt_split if (base / config.tnt_split).is_dir() else base
         super().__init__(config, split, scans=scans, num_views=num_views, fix_res=fix_res,
                          root=root, **kwargs)
+        other = {"cams": "cams_1", "cams_1": "cams"}[self.cams_dir]
+        for scan in self.scans:
+            if not (self.root / scan / self.cams_dir).is_dir():
+                hint = (f"; {other}/ exists: data.tnt_cams={other} reads it"
+                        if (self.root / scan / other).is_dir() else "")
+                raise FileNotFoundError(f"TanksAndTemplesDataset: missing camera folder: expected "
+                                        f"{(self.root / scan / self.cams_dir).resolve()} "
+                                        f"(data.tnt_cams={self.cams_dir}){hint}")
 
-    def _default_scans(self) -> list[str]:
-        return self._scan_list(self.config.test_list, ("tnt", self.config.tnt_split))
+    @property
+    def shipped_list(self) -> tuple[str, str]:
+        return ("tnt", self.config.tnt_split)
 
     def _image_path(self, scan: str, vid: int) -> Path:
-        return image_file(self.root / scan / "images", f"{vid:08d}")
+        return view_image((self.root / scan / "images",), vid)
 
     def _sweep(self, scan: str, cam: Camera) -> tuple[float, float]:
         if self.cams_dir == "cams":
@@ -371,6 +408,14 @@ class TanksAndTemplesDataset(MVSEvalDataset):
         else:  # TransMVSNet's cams_1: "depth_min depth_max"
             depth_max = cam.depth_interval
         return cam.depth_min, (depth_max - cam.depth_min) / self.num_depth
+
+    def _sweep_hint(self, cam: Camera) -> str:
+        if self.cams_dir != "cams_1" or len(cam.depth_fields) != 2:
+            return ""
+        return (f"; in {self.cams_dir}/ a 2-field depth line is 'DEPTH_MIN DEPTH_MAX' "
+                f"(TransMVSNet's tnt_eval), so DEPTH_MAX {cam.depth_interval:g} <= DEPTH_MIN "
+                f"{cam.depth_min:g}; cams whose 2nd field is the interval go in cams/ "
+                f"(data.tnt_cams=cams)")
 
 
 # ----------------------------------------------------------------------------------------------
