@@ -10,7 +10,7 @@ Variables are ``{"params": ..., "batch_stats": ...}`` of ``CTMVSNet(config)``.
   whatever the file (:func:`checkpoint_kind`):
 
   - an official PyTorch ``.ckpt`` / ``.pth`` (``{"model": state_dict}`` or a bare state_dict;
-    needs torch);
+    read without PyTorch: :mod:`ctmvs_jax.torch_checkpoint`);
   - a state_dict ``.npz`` in official key names, keys optionally prefixed ``module.``
     (DataParallel) or ``state_dict/`` (the parity fixtures, whose other arrays are ignored);
   - a Flax msgpack of ``{"params", "batch_stats"}`` (:func:`save_variables_msgpack`);
@@ -48,6 +48,7 @@ from ctmvs_jax.atomic import atomic_path
 from ctmvs_jax.config import CTMVSNetConfig
 from ctmvs_jax.data.samples import STAGES
 from ctmvs_jax.model import CTMVSNet
+from ctmvs_jax.torch_checkpoint import TorchCheckpointError, read_torch_checkpoint
 
 logger = logging.getLogger(__name__)
 
@@ -336,33 +337,30 @@ def strip_prefixes(state_dict: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def read_torch_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """The state_dict of an official ``.ckpt`` (``{"model": state_dict, ...}`` or a bare
-    state_dict) as name -> numpy, keys as stored. Needs PyTorch (``pip install
-    "ctmvs_jax[torch]"``)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path.resolve()}")
+    """The state_dict of an official ``.ckpt`` (``{"model": state_dict, ...}``, ``{"state_dict":
+    ...}`` or a bare state_dict) as name -> numpy, keys as stored. Read without PyTorch and
+    without running the pickle's code (:mod:`ctmvs_jax.torch_checkpoint`)."""
     try:
-        import torch
-    except ImportError as err:
-        raise ImportError(
-            f"reading the PyTorch checkpoint {path.resolve()} needs torch, which is not "
-            f"installed: pip install 'ctmvs_jax[torch]' (or convert it once elsewhere with "
-            f"ctmvs_jax.weights.save_state_dict_npz and pass the .npz)") from err
-    try:
-        checkpoint = torch.load(str(path), map_location="cpu", weights_only=False)
-    except Exception as err:  # noqa: BLE001 - torch raises many types on corrupt files
-        raise WeightsError(f"{path.resolve()}: not a readable PyTorch checkpoint "
-                           f"({type(err).__name__}: {err})") from err
-    if isinstance(checkpoint, Mapping) and "model" in checkpoint:
-        state_dict = checkpoint["model"]
-    elif isinstance(checkpoint, Mapping) and all(hasattr(v, "shape") for v in checkpoint.values()):
-        state_dict = checkpoint
-    else:
+        checkpoint = read_torch_checkpoint(path)
+    except TorchCheckpointError as err:
+        raise WeightsError(str(err)) from err
+    path = Path(path).resolve()
+    state_dict = checkpoint
+    if isinstance(checkpoint, Mapping):
+        for key in ("model", "state_dict"):
+            if isinstance(checkpoint.get(key), Mapping):
+                state_dict = checkpoint[key]
+                break
+    if not isinstance(state_dict, Mapping) or not state_dict:
         keys = list(checkpoint) if isinstance(checkpoint, Mapping) else type(checkpoint).__name__
-        raise WeightsError(f"{path.resolve()}: expected {{'model': state_dict, ...}} or a "
-                           f"state_dict, got {keys}")
-    return {k: v.detach().cpu().numpy() for k, v in state_dict.items()}
+        raise WeightsError(f"{path}: expected {{'model': state_dict, ...}} or a state_dict, "
+                           f"got {keys}")
+    others = [k for k, v in state_dict.items() if not isinstance(v, np.ndarray)]
+    if others:
+        raise WeightsError(f"{path}: expected a tensor for every state_dict key, got "
+                           f"{type(state_dict[others[0]]).__name__} for {others[0]!r}"
+                           + (f" (and {len(others) - 1} more)" if len(others) > 1 else ""))
+    return {str(k): v for k, v in state_dict.items()}
 
 
 def read_npz_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
@@ -454,8 +452,7 @@ def read_weights(path: str | os.PathLike, model_config: CTMVSNetConfig | None = 
         default ``CTMVSNetConfig()``. Ignored when ``template`` is given.
       template: a variable tree to fit (e.g. the variables training just initialised).
     Raises:
-      FileNotFoundError (full path), ImportError (a ``.ckpt`` without torch),
-      :class:`WeightsError` (unknown or corrupt file), :class:`WeightsMismatchError`.
+      FileNotFoundError (full path), :class:`WeightsError` (unknown or corrupt file), :class:`WeightsMismatchError`.
     """
     path = Path(path)
     if not path.exists():
@@ -501,7 +498,7 @@ def file_sha256(path: str | os.PathLike) -> str:
 
 
 def save_state_dict_npz(path: str | os.PathLike, state_dict: Mapping[str, Any]) -> None:
-    """Write a state_dict as ``.npz`` (keys kept), atomically: weights that move without torch."""
+    """Write a state_dict as ``.npz`` (keys kept), atomically."""
     if not os.fspath(path).endswith(".npz"):
         raise ValueError(f"save_state_dict_npz: expected a .npz path, got {os.fspath(path)}")
     with atomic_path(path) as tmp:

@@ -8,7 +8,6 @@ import json
 import logging
 import os
 import shutil
-import sys
 
 import jax
 import numpy as np
@@ -132,16 +131,9 @@ def test_torch_checkpoints_when_torch_is_installed(small_variables, tmp_path):
     checkpoint = {"epoch": 15, "optimizer": {},
                   "model": {f"module.{k}": torch.from_numpy(v) for k, v in state_dict.items()}}
     torch.save(checkpoint, tmp_path / "model_000015.ckpt")
-    _assert_same_tree(weights.load_variables(tmp_path / "model_000015.ckpt", SMALL),
-                      small_variables)
-
-
-def test_torch_checkpoint_without_torch_is_a_clear_import_error(tmp_path, monkeypatch):
-    path = tmp_path / "model_dtu.ckpt"
-    path.write_bytes(b"\x80\x02not really")
-    monkeypatch.setitem(sys.modules, "torch", None)  # import torch -> ImportError
-    with pytest.raises(ImportError, match=r"needs torch.*pip install 'ctmvs_jax\[torch\]'"):
-        weights.load_variables(path, SMALL)
+    torch.save(checkpoint, tmp_path / "legacy.pth", _use_new_zipfile_serialization=False)
+    for name in ("model_000015.ckpt", "legacy.pth"):  # read without torch either way
+        _assert_same_tree(weights.load_variables(tmp_path / name, SMALL), small_variables)
 
 
 # -- the fit check ----------------------------------------------------------------------------
