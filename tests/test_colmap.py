@@ -7,6 +7,7 @@ import dataclasses
 import json
 import logging
 import shutil
+import struct
 
 import numpy as np
 import pytest
@@ -130,6 +131,79 @@ def test_text_and_binary_format_errors(setup, tmp_path):
     images.write_text("1 1 0 0 0 0 0 0 1 a.png\n\n2 1 0 0 0 0 0 1 1 b.png\n3 4 -1\n")
     parsed = colmap.read_images_text(images)
     assert len(parsed[1].xys) == 0 and parsed[2].point3d_ids.tolist() == [-1]
+
+
+
+@pytest.mark.parametrize("encode", [lambda t: b"\xef\xbb\xbf" + t.encode(),
+                                    lambda t: t.encode("utf-16"),
+                                    lambda t: t.replace("\n# ", "\n  # ").encode()],
+                         ids=["utf8-bom", "utf16-bom", "indented-comment"])
+def test_text_models_as_other_tools_write_them(setup, encode, tmp_path):
+    """Windows tools' byte-order marks and indented comments (COLMAP skips those too)."""
+    for name in colmap.MODEL_FILES:
+        text = (setup["txt"] / f"{name}.txt").read_text(encoding="utf-8")
+        (tmp_path / f"{name}.txt").write_bytes(encode(text))
+    back = colmap.read_model(tmp_path)
+    assert back.cameras == setup["model"].cameras and back.images == setup["model"].images
+    assert back.points == setup["model"].points
+
+
+def test_image_names_keep_their_inner_spaces(tmp_path):
+    images = tmp_path / "images.txt"
+    images.write_text("1 1 0 0 0 0 0 0 1 sub dir/my  photo 1.png  \r\n\r\n")
+    assert colmap.read_images_text(images)[1].name == "sub dir/my  photo 1.png"
+
+
+def test_invalid_models_name_the_file_and_what_was_expected(tmp_path):
+    bad = tmp_path / "points3D.bin"
+    bad.write_bytes(b"# 3D point list with one line of data per point:\n")  # text saved as .bin
+    with pytest.raises(io.MVSFormatError, match=r"points3D.bin: the header says \d+ points, but "
+                                                r"the 41 bytes after it hold at most 0"):
+        colmap.read_points3d_binary(bad)
+    images = tmp_path / "images.txt"
+    images.write_text("1 1 0 0 0 0 0 0 1 a.png\n\n1 1 0 0 0 0 0 0 1 b.png\n\n")
+    with pytest.raises(io.MVSFormatError, match=r"images.txt:3: image id 1 appears twice"):
+        colmap.read_images_text(images)
+    images.write_text("1 0 0 0 0 0 0 0 1 a.png\n\n")
+    with pytest.raises(io.MVSFormatError, match=r"images.txt:1: image 1: expected a finite pose "
+                                                r"with a non-zero quaternion"):
+        colmap.read_images_text(images)
+    points = tmp_path / "points3D.txt"
+    points.write_text("7 0 0 1 1 2 3 0.5\n7 0 0 2 1 2 3 0.5\n")
+    with pytest.raises(io.MVSFormatError, match=r"points3D.txt: point3D id 7 appears 2 times"):
+        colmap.read_points3d_text(points)
+
+
+def test_pycolmap_written_rig_model_reads_as_pycolmap_has_it(tmp_path):
+    """A COLMAP 3.12+ model (two rigs of two cameras: rigs/frames files beside the three) written
+    by pycolmap, binary and text: every camera, pose, keypoint and track as pycolmap has them."""
+    pycolmap = pytest.importorskip("pycolmap")
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs, options.num_cameras_per_rig, options.num_frames_per_rig = 2, 2, 3
+    options.num_points3D, options.camera_model_id = 50, pycolmap.CameraModelId.PINHOLE
+    options.camera_params = [100.0, 110.0, 48.0, 32.0]
+    rec = pycolmap.synthesize_dataset(options)
+    for kind in ("binary", "text"):
+        (tmp_path / kind).mkdir()
+        getattr(rec, f"write_{kind}")(str(tmp_path / kind))
+        assert (tmp_path / kind / ("rigs.bin" if kind == "binary" else "rigs.txt")).is_file()
+        model = colmap.read_model(tmp_path / kind)
+        assert {i: (c.model, c.width, c.height, c.params.tolist()) for i, c in model.cameras.items()} \
+            == {i: (c.model.name, c.width, c.height, c.params.tolist()) for i, c in rec.cameras.items()}
+        assert sorted(model.images) == sorted(rec.images)
+        for image_id, image in rec.images.items():
+            ours = model.images[image_id]
+            assert (ours.name, ours.camera_id) == (image.name, image.camera_id)
+            np.testing.assert_allclose(ours.extrinsic[:3], image.cam_from_world().matrix(), atol=1e-12)
+            assert ours.point3d_ids.tolist() == [p.point3D_id if p.has_point3D() else -1
+                                                 for p in image.points2D]
+        pts = model.points
+        for row, point_id in enumerate(pts.ids):
+            point = rec.points3D[int(point_id)]
+            np.testing.assert_array_equal(pts.xyz[row], point.xyz)
+            a, b = pts.track_offsets[row:row + 2]
+            assert list(zip(pts.track_image_ids[a:b], pts.track_point2d_idx[a:b])) == \
+                [(e.image_id, e.point2D_idx) for e in point.track.elements]
 
 
 # ---------------------------------------------------------------------------------------------- conversion

@@ -26,6 +26,7 @@ from typing import Sequence
 
 import numpy as np
 
+from ..file_bytes import read_lines
 from ..io import MVSFormatError, PathLike, require_file
 from .model import (CAMERA_MODEL_IDS, CAMERA_MODELS, CameraModel, ColmapCamera, ColmapImage,
                     ColmapModel, Points3D)
@@ -44,9 +45,29 @@ POINT2D_DTYPE = np.dtype([("x", "<f8"), ("y", "<f8"), ("id", "<i8")])
 # ----------------------------------------------------------------------------------------------
 
 def _data_lines(path: Path) -> list[tuple[int, str]]:
-    """``(1-based line number, text)`` of every line that is not a ``#`` comment (blank kept)."""
-    with open(path, "r", encoding="utf-8", errors="replace") as f:
-        return [(i + 1, line.rstrip("\r\n")) for i, line in enumerate(f) if not line.startswith("#")]
+    """``(1-based line number, text)`` of every line that is not a ``#`` comment (blank kept).
+
+    As COLMAP's readers, a comment may be indented. The text may carry a byte-order mark (UTF-8
+    or UTF-16, as Windows tools write) and any line ends (:func:`~ctmvs_jax.data.file_bytes.read_lines`).
+    """
+    return [(i + 1, line) for i, line in enumerate(read_lines(path))
+            if not line.lstrip().startswith("#")]
+
+
+def _check_new_id(path: Path, lineno: int | None, what: str, new_id: int, seen) -> None:
+    """Refuse an id already read: a model holds each camera / image / point id once."""
+    if new_id in seen:
+        raise MVSFormatError(path, lineno, f"{what} id {new_id} appears twice; expected unique "
+                                           f"{what} ids")
+
+
+def _check_pose(path: Path, lineno: int | None, image_id: int, pose: Sequence[float]) -> None:
+    """Refuse a non-finite pose or a zero quaternion (no rotation; NaN cameras downstream)."""
+    pose = np.asarray(pose, np.float64)
+    if not np.isfinite(pose).all() or not np.linalg.norm(pose[:4]) > 1e-12:
+        raise MVSFormatError(path, lineno, f"image {image_id}: expected a finite pose with a "
+                                           f"non-zero quaternion QW QX QY QZ, got "
+                                           f"{pose.tolist()}")
 
 
 def _numbers(path: Path, lineno: int, tokens: Sequence[str], kind, what: str) -> list:
@@ -81,6 +102,7 @@ def read_cameras_text(path: PathLike) -> dict[int, ColmapCamera]:
             raise MVSFormatError(path, lineno, f"expected {model.num_params} parameters for a "
                                                f"{model.name} camera, got {len(tokens) - 4}")
         params = _numbers(path, lineno, tokens[4:], float, f"{model.name} parameters (floats)")
+        _check_new_id(path, lineno, "camera", cam_id, cameras)
         cameras[cam_id] = ColmapCamera(cam_id, model.name, width, height, params)
     return cameras
 
@@ -102,7 +124,9 @@ def read_images_text(path: PathLike) -> dict[int, ColmapImage]:
         image_id, camera_id = _numbers(path, lineno, [tokens[0], tokens[8]], int,
                                        "integer IMAGE_ID and CAMERA_ID")
         pose = _numbers(path, lineno, tokens[1:8], float, "QW QX QY QZ TX TY TZ (floats)")
-        name = " ".join(tokens[9:])
+        _check_new_id(path, lineno, "image", image_id, images)
+        _check_pose(path, lineno, image_id, pose)
+        name = line.split(None, 9)[9].rstrip()  # the rest of the line: spaces in names kept
         points = lines[k][1].split() if k < len(lines) else []
         points_no = lines[k][0] if k < len(lines) else lineno + 1
         k += 1
@@ -137,9 +161,18 @@ def read_points3d_text(path: PathLike) -> Points3D:
         lengths.append(len(tracks[-1]) // 2)
     if not ids:
         return Points3D.empty()
+    _check_unique_point_ids(path, np.array(ids))
     track = np.array([t for tr in tracks for t in tr], np.int64).reshape(-1, 2)
     return Points3D(np.array(ids), np.array(xyz), np.array(rgb), np.array(err),
                     np.concatenate([[0], np.cumsum(lengths)]), track[:, 0], track[:, 1])
+
+
+def _check_unique_point_ids(path: Path, ids: np.ndarray) -> None:
+    uniq, counts = np.unique(ids, return_counts=True)
+    if (counts > 1).any():
+        raise MVSFormatError(path, None, f"point3D id {int(uniq[counts > 1][0])} appears "
+                                         f"{int(counts[counts > 1][0])} times; expected unique "
+                                         f"point3D ids")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -174,6 +207,19 @@ class _Reader:
         self.pos += size
         return out
 
+    def count(self, min_record: int, what: str) -> int:
+        """The ``uint64`` number of records that opens a file, checked against its size (each
+        record takes at least ``min_record`` bytes): a corrupt or non-COLMAP file gives an error,
+        not an attempt to allocate its first 8 bytes' worth of records."""
+        (count,) = self.unpack("Q", f"the number of {what}")
+        left = len(self.data) - self.pos
+        if count > left // min_record:
+            raise MVSFormatError(self.path, None, f"the header says {count} {what}, but the "
+                                                  f"{left} bytes after it hold at most "
+                                                  f"{left // min_record} ({min_record} bytes or "
+                                                  f"more each): expected a COLMAP binary file")
+        return count
+
     def string(self, what: str) -> str:
         end = self.data.find(b"\x00", self.pos)
         if end < 0:
@@ -194,7 +240,7 @@ def read_cameras_binary(path: PathLike) -> dict[int, ColmapCamera]:
     """Read ``cameras.bin``: ``{camera_id: ColmapCamera}``."""
     reader = _Reader(require_file(path, "COLMAP cameras file"))
     cameras = {}
-    (count,) = reader.unpack("Q", "the number of cameras")
+    count = reader.count(24, "cameras")
     for k in range(count):
         cam_id, model_id, width, height = reader.unpack("iiQQ", f"camera {k}'s id, model, size")
         if model_id not in CAMERA_MODELS:
@@ -203,6 +249,7 @@ def read_cameras_binary(path: PathLike) -> dict[int, ColmapCamera]:
                                                     f"{sorted(CAMERA_MODELS)}")
         model = CAMERA_MODELS[model_id]
         params = reader.array("<f8", model.num_params, f"camera {cam_id}'s {model.name} parameters")
+        _check_new_id(reader.path, None, "camera", cam_id, cameras)
         cameras[cam_id] = ColmapCamera(cam_id, model.name, width, height, params.copy())
     reader.finish()
     return cameras
@@ -212,9 +259,11 @@ def read_images_binary(path: PathLike) -> dict[int, ColmapImage]:
     """Read ``images.bin``."""
     reader = _Reader(require_file(path, "COLMAP images file"))
     images = {}
-    (count,) = reader.unpack("Q", "the number of images")
+    count = reader.count(73, "images")
     for k in range(count):
         image_id, *pose, camera_id = reader.unpack("i7di", f"image {k}'s id, qvec, tvec, camera id")
+        _check_new_id(reader.path, None, "image", image_id, images)
+        _check_pose(reader.path, None, image_id, pose)
         name = reader.string(f"image {image_id}'s name")
         (num,) = reader.unpack("Q", f"image {image_id}'s number of 2D points")
         pts = reader.array(POINT2D_DTYPE, num, f"image {image_id}'s 2D points")
@@ -227,7 +276,7 @@ def read_images_binary(path: PathLike) -> dict[int, ColmapImage]:
 def read_points3d_binary(path: PathLike) -> Points3D:
     """Read ``points3D.bin``."""
     reader = _Reader(require_file(path, "COLMAP points3D file"))
-    (count,) = reader.unpack("Q", "the number of points")
+    count = reader.count(51, "points")
     ids = np.zeros(count, np.int64)
     xyz = np.zeros((count, 3))
     rgb = np.zeros((count, 3), np.uint8)
@@ -239,6 +288,7 @@ def read_points3d_binary(path: PathLike) -> Points3D:
         ids[k], xyz[k], rgb[k], err[k], lengths[k] = pid, (x, y, z), (r, g, b), e, length
         tracks.append(reader.array("<i4", 2 * length, f"point {pid}'s track"))
     reader.finish()
+    _check_unique_point_ids(reader.path, ids)
     track = (np.concatenate(tracks) if tracks else np.zeros(0, np.int32)).reshape(-1, 2)
     return Points3D(ids, xyz, rgb, err, np.concatenate([[0], np.cumsum(lengths)]),
                     track[:, 0], track[:, 1])
