@@ -172,6 +172,32 @@ def test_invalid_models_name_the_file_and_what_was_expected(tmp_path):
     points.write_text("7 0 0 1 1 2 3 0.5\n7 0 0 2 1 2 3 0.5\n")
     with pytest.raises(io.MVSFormatError, match=r"points3D.txt: point3D id 7 appears 2 times"):
         colmap.read_points3d_text(points)
+    camera = colmap.ColmapCamera(4, "PINHOLE", W, H, [0, 100, 48, 32])
+    with pytest.raises(ValueError, match=r"camera 4 in .*cameras.txt \(PINHOLE\): expected finite "
+                                         r"positive focal lengths.*fx 0.0"):
+        colmap.pinhole_intrinsic(camera, tmp_path / "cameras.txt")
+
+
+def test_camera_models_of_colmap_3_12(tmp_path):
+    """Ids 12-17 (pycolmap / COLMAP 3.12+): exact pinholes when distortion-free, else refused."""
+    models = [(12, [100, 48, 32, 0]), (13, [100, 110, 48, 32, 0]), (16, [100, 110, 48, 32, 0, 1.3]),
+              (13, [100, 110, 48, 32, 0.1]), (14, [100, 48, 32]), (15, [100, 110, 48, 32]),
+              (17, [96, 64])]
+    data = struct.pack("<Q", len(models)) + b"".join(
+        struct.pack("<iiQQ", k, model_id, W, H) + np.array(params, "<f8").tobytes()
+        for k, (model_id, params) in enumerate(models))
+    (tmp_path / "cameras.bin").write_bytes(data)
+    cameras = colmap.read_cameras_binary(tmp_path / "cameras.bin")
+    assert [c.model for c in cameras.values()] == ["SIMPLE_DIVISION", "DIVISION", "EUCM", "DIVISION",
+                                                  "SIMPLE_FISHEYE", "FISHEYE", "EQUIRECTANGULAR"]
+    np.testing.assert_allclose(colmap.pinhole_intrinsic(cameras[0]), [[100, 0, 47.5], [0, 100, 31.5], [0, 0, 1]])
+    for k in (1, 2):
+        np.testing.assert_allclose(colmap.pinhole_intrinsic(cameras[k]),
+                                   [[100, 0, 47.5], [0, 110, 31.5], [0, 0, 1]])
+    for k, what in ((3, r"distortion parameters \[0.1\]"), (4, "fisheye or spherical"),
+                    (6, "fisheye or spherical")):
+        with pytest.raises(colmap.UnsupportedCameraError, match=f"camera {k} .*{what}.*image_undistorter"):
+            colmap.pinhole_intrinsic(cameras[k])
 
 
 def test_pycolmap_written_rig_model_reads_as_pycolmap_has_it(tmp_path):

@@ -78,8 +78,8 @@ def pinhole_intrinsic(camera: ColmapCamera, source: PathLike | None = None,
     model = CAMERA_MODELS[CAMERA_MODEL_IDS[camera.model]]
     where = f" in {Path(source).resolve()}" if source is not None else ""
     if model.distortion is None or np.any(camera.params[list(model.distortion)] != 0):
-        what = ("a fisheye model" if model.distortion is None else
-                f"distortion parameters {camera.params[list(model.distortion)].tolist()}")
+        what = ("a fisheye or spherical (non-perspective) projection" if model.distortion is None
+                else f"distortion parameters {camera.params[list(model.distortion)].tolist()}")
         raise UnsupportedCameraError(
             f"camera {camera.id}{where} is {model.name} with {what}: only PINHOLE and "
             f"SIMPLE_PINHOLE cameras (undistorted images) can be converted. Undistort first: "
@@ -91,6 +91,10 @@ def pinhole_intrinsic(camera: ColmapCamera, source: PathLike | None = None,
         cx, cy = p[1], p[2]
     else:
         fx, fy, cx, cy = p[:4]
+    if not (np.isfinite([fx, fy, cx, cy]).all() and fx > 0 and fy > 0):
+        raise ValueError(f"camera {camera.id}{where} ({model.name}): expected finite positive "
+                         f"focal lengths and a finite principal point, got fx {fx}, fy {fy}, "
+                         f"cx {cx}, cy {cy}")
     shift = 0.5 if half_pixel else 0.0
     return np.array([[fx, 0.0, cx - shift], [0.0, fy, cy - shift], [0.0, 0.0, 1.0]])
 

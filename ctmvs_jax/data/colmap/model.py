@@ -31,8 +31,10 @@ class CameraModel:
     distortion: tuple[int, ...] | None
 
 
-# As in COLMAP's src/colmap/sensor/models.h. Fisheye models are not perspective even with zero
-# distortion (equidistant projection), so they are never accepted.
+# As in COLMAP's src/colmap/sensor/models.h (ids 12-17: COLMAP 3.12+ / pycolmap 3.12+). Fisheye
+# and equirectangular models are not perspective even with zero distortion (equidistant or
+# spherical projection), so they are never accepted. The division models with k = 0 and EUCM
+# with alpha = 0 (beta then plays no part) project exactly as a pinhole.
 CAMERA_MODELS = {m.id: m for m in (
     CameraModel(0, "SIMPLE_PINHOLE", 3, ()),
     CameraModel(1, "PINHOLE", 4, ()),
@@ -46,11 +48,17 @@ CAMERA_MODELS = {m.id: m for m in (
     CameraModel(9, "RADIAL_FISHEYE", 5, None),
     CameraModel(10, "THIN_PRISM_FISHEYE", 12, None),
     CameraModel(11, "RAD_TAN_THIN_PRISM_FISHEYE", 16, None),
+    CameraModel(12, "SIMPLE_DIVISION", 4, (3,)),
+    CameraModel(13, "DIVISION", 5, (4,)),
+    CameraModel(14, "SIMPLE_FISHEYE", 3, None),
+    CameraModel(15, "FISHEYE", 4, None),
+    CameraModel(16, "EUCM", 6, (4,)),
+    CameraModel(17, "EQUIRECTANGULAR", 2, None),
 )}
 CAMERA_MODEL_IDS = {m.name: m.id for m in CAMERA_MODELS.values()}
 
 # Perspective models with one focal length (params f cx cy ...); the others start fx fy cx cy.
-SIMPLE_FOCAL_MODELS = frozenset({"SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"})
+SIMPLE_FOCAL_MODELS = frozenset({"SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "SIMPLE_DIVISION"})
 
 
 class UnsupportedCameraError(ValueError):
