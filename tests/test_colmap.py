@@ -351,6 +351,27 @@ def test_sparse_view_falls_back_to_the_global_range(scene, sparse, setup, tmp_pa
     assert np.mean((gt >= result.depth_min[4]) & (gt <= result.depth_max[4])) >= 0.99
 
 
+def test_model_without_points_in_front_is_refused_naming_points3d(scene, setup, tmp_path):
+    empty = dataclasses.replace(setup["model"], points=colmap.Points3D.empty())
+    sparse_dir = writers.write_model(tmp_path / "sparse", empty, ".bin")
+    with pytest.raises(ValueError, match=r"points3D.bin: 0 3D points.*none in front.*"
+                                         r"point_triangulator"):
+        colmap.convert(sparse_dir, setup["images"], tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
+def test_views_seeing_their_points_behind_them_are_named(caplog):
+    depths = np.array([5.0, 6.0, -5.0, -6.0, 7.0, np.nan, np.inf])
+    view = np.array([0, 0, 1, 1, 1, 0, 0])
+    with caplog.at_level(logging.WARNING, logger="ctmvs_jax.data.colmap"):
+        colmap.check_observations(depths, view, ["a.png", "b.png"], "points3D.bin", 4)
+    [record] = caplog.records
+    assert "1 image(s)" in record.getMessage() and "b.png" in record.getMessage()
+    assert "a.png" not in record.getMessage() and "camera-to-world" in record.getMessage()
+    lo, hi, _, counts = colmap.depth_ranges(depths, view, 2, min_points=1)
+    assert np.isfinite(hi).all() and counts.tolist() == [2, 1]  # NaN / inf depths ignored
+
+
 def test_depth_ranges_options_and_clipping():
     depths = np.concatenate([np.linspace(10, 20, 101), np.linspace(1, 2, 101)])
     view = np.repeat([0, 1], 101)

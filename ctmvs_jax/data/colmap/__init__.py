@@ -13,9 +13,9 @@ Modules, one idea each:
 The names below are re-exported here (``from ctmvs_jax.data import colmap; colmap.convert(...)``).
 """
 
-from .conversion import (ConversionResult, camera_distance_scale, convert, depth_ranges,
-                         observation_depths, observations, pinhole_intrinsic, scaled_model,
-                         view_selection)
+from .conversion import (ConversionResult, camera_distance_scale, check_observations, convert,
+                         depth_ranges, observation_depths, observations, pinhole_intrinsic,
+                         scaled_model, view_selection)
 from .formats import (MODEL_FILES, POINT2D_DTYPE, read_cameras_binary, read_cameras_text,
                       read_images_binary, read_images_text, read_model, read_points3d_binary,
                       read_points3d_text)
@@ -30,7 +30,7 @@ __all__ = [
     "ColmapModel", "UnsupportedCameraError", "qvec_to_rotmat", "rotmat_to_qvec", "MODEL_FILES",
     "POINT2D_DTYPE", "read_model", "read_cameras_text", "read_cameras_binary", "read_images_text",
     "read_images_binary", "read_points3d_text", "read_points3d_binary", "pinhole_intrinsic",
-    "observations", "observation_depths", "depth_ranges", "view_selection",
+    "observations", "observation_depths", "check_observations", "depth_ranges", "view_selection",
     "camera_distance_scale", "scaled_model", "ConversionResult", "convert",
     "EXHAUSTIVE_MAX_IMAGES", "GUIDED_MATCHING", "PEAK_THRESHOLD", "SfmError", "SfmResult",
     "reconstruct", "require_pycolmap", "main",

@@ -57,7 +57,7 @@ from .model import (CAMERA_MODEL_IDS, CAMERA_MODELS, SIMPLE_FOCAL_MODELS, Colmap
 logger = logging.getLogger(__name__)
 
 __all__ = ["pinhole_intrinsic", "observations", "observation_depths", "depth_ranges",
-           "view_selection", "camera_distance_scale", "scaled_model", "ConversionResult",
+           "check_observations", "view_selection", "camera_distance_scale", "scaled_model", "ConversionResult",
            "convert", "check_output_folder", "temporary_sibling", "replace_folder"]
 
 
@@ -180,7 +180,8 @@ def depth_ranges(depths: np.ndarray, view: np.ndarray, num_views: int,
     """Per-view depth ranges from the depths of the observed sparse points.
 
     Args:
-      depths: ``[T]`` camera-z depth of each observation (non-positive ones are ignored);
+      depths: ``[T]`` camera-z depth of each observation (non-positive and non-finite ones are
+        ignored);
       view: int ``[T]`` the view of each; num_views: ``V``.
       percentiles: ``(low, high)`` in [0, 100]; margin: relative widening (``lo * (1 - m)``,
         ``hi * (1 + m)``); the result is clipped to stay positive.
@@ -198,7 +199,7 @@ def depth_ranges(depths: np.ndarray, view: np.ndarray, num_views: int,
     if margin < 0:
         raise ValueError(f"depth_ranges: expected a non-negative margin, got {margin}")
     depths, view = np.asarray(depths, np.float64), np.asarray(view, np.int64)
-    front = depths > 0
+    front = np.isfinite(depths) & (depths > 0)
     depths, view = depths[front], view[front]
     if depths.size == 0:
         raise ValueError("depth_ranges: no sparse point lies in front of any camera; expected a "
@@ -218,6 +219,28 @@ def depth_ranges(depths: np.ndarray, view: np.ndarray, num_views: int,
         else:
             lo[v], hi[v] = _widened(group, (lo_p, hi_p), margin, outlier_tail)
     return lo, hi, fallback, counts
+
+
+def check_observations(depths: np.ndarray, view: np.ndarray, names: Sequence[str],
+                       points_file: PathLike | str, num_points: int) -> None:
+    """Refuse a model whose points no view sees in front of it (``depths [T]`` of the views
+    ``view [T]`` of :func:`observations`), naming ``points_file``; warn naming the images that see
+    most of their points behind them (COLMAP keeps none there: camera-to-world poses written
+    where world-to-camera ones belong?)."""
+    depths, view = np.asarray(depths, np.float64), np.asarray(view, np.int64)
+    front = np.isfinite(depths) & (depths > 0)
+    if not front.any():
+        raise ValueError(f"{points_file}: {num_points} 3D points, {len(depths)} observations by "
+                         f"the {len(names)} registered images, none in front of its camera; "
+                         f"expected a model with triangulated points (for known poses: 'colmap "
+                         f"point_triangulator')")
+    behind = np.bincount(view[~front], minlength=len(names))
+    total = np.bincount(view, minlength=len(names))
+    bad = [names[v] for v in np.nonzero(behind * 2 > total)[0]]
+    if bad:
+        logger.warning("%d image(s) see most of their sparse points behind the camera (%s%s): "
+                       "expected world-to-camera poses (COLMAP's QW..TZ); were camera-to-world "
+                       "ones written?", len(bad), ", ".join(bad[:5]), " ..." if len(bad) > 5 else "")
 
 
 def view_selection(xyz: np.ndarray, view: np.ndarray, point: np.ndarray, centers: np.ndarray,
@@ -450,6 +473,8 @@ def convert(sparse_dir: PathLike, images_dir: PathLike, out: PathLike, *, num_de
     intrinsics, extrinsics, sizes = _view_cameras(model, image_ids, half_pixel)
     view, point = observations(model, image_ids)
     depths = observation_depths(model.points.xyz, extrinsics, view, point)
+    check_observations(depths, view, names, model.paths.get("points3D", "points3D"),
+                       len(model.points))
     lo, hi, fallback, counts = depth_ranges(depths, view, len(image_ids), percentiles, margin,
                                             min_points, names, outlier_tail)
     scores = view_selection(model.points.xyz, view, point, cam.camera_centers(extrinsics))

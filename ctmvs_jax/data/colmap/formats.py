@@ -13,8 +13,9 @@ All little-endian when binary:
   binary ``uint64 count``, then ``uint64 id, float64 xyz[3], uint8 rgb[3], float64 error,
   uint64 track_length, track_length x (int32 image_id, int32 point2D_idx)``.
 
-COLMAP 3.12+ also writes ``rigs`` and ``frames`` files; a single-camera model does not need them
-and they are not read. Writers are not part of the package (nothing here writes COLMAP models;
+COLMAP 3.12+ also writes ``rigs`` and ``frames`` files; they are not read: each image's line
+holds its camera's composed pose (``cam_from_world`` = sensor-from-rig x rig-from-world), also
+in multi-camera rigs, and only registered images are written. Writers are not part of the package (nothing here writes COLMAP models;
 the tests have their own, ``tests/colmap_writers.py``).
 """
 
