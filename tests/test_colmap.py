@@ -485,6 +485,17 @@ def test_missing_files_name_the_full_path(setup, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["images", "sparse"]
 
 
+def test_image_paths_windows_separators_and_all_missing_at_once(tmp_path):
+    (tmp_path / "cam0").mkdir()
+    (tmp_path / "cam0" / "0001.png").write_bytes(b"")
+    (tmp_path / "a b.png").write_bytes(b"")
+    assert colmap.image_paths(tmp_path, ["cam0\\0001.png", "a b.png"]) == [
+        tmp_path / "cam0" / "0001.png", tmp_path / "a b.png"]
+    with pytest.raises(FileNotFoundError, match=r"missing image\(s\): 4 of the 5 .*cam1/x.png, "
+                                                r".*y.png, .*z.png \.\.\."):
+        colmap.image_paths(tmp_path, ["a b.png", "cam1/x.png", "y.png", "z.png", "w.png"])
+
+
 def test_wrong_image_size_is_a_clear_error(setup, tmp_path):
     images = tmp_path / "images"
     shutil.copytree(setup["images"], images)

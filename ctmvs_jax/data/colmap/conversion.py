@@ -57,8 +57,8 @@ from .model import (CAMERA_MODEL_IDS, CAMERA_MODELS, SIMPLE_FOCAL_MODELS, Colmap
 logger = logging.getLogger(__name__)
 
 __all__ = ["pinhole_intrinsic", "observations", "observation_depths", "depth_ranges",
-           "check_observations", "view_selection", "camera_distance_scale", "scaled_model", "ConversionResult",
-           "convert", "check_output_folder", "temporary_sibling", "replace_folder"]
+           "check_observations", "view_selection", "image_paths", "camera_distance_scale",
+           "scaled_model", "ConversionResult", "convert", "check_output_folder", "temporary_sibling", "replace_folder"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -380,6 +380,30 @@ def _view_cameras(model: ColmapModel, image_ids: Sequence[int], half_pixel: bool
     return np.stack(intr), np.stack(extr), sizes
 
 
+def image_paths(images_dir: Path, names: Sequence[str]) -> list[Path]:
+    """The file of each COLMAP image name under ``images_dir``, all checked before any is copied.
+
+    A name with Windows separators (``cam0\\0001.png``, as models written on Windows may hold)
+    that is not found as it is, is looked up with ``/``. Raises one ``FileNotFoundError``
+    naming the folder, how many are missing and the first few.
+    """
+    paths, missing = [], []
+    for name in names:
+        path = images_dir / name
+        if not path.is_file() and "\\" in name and (images_dir / name.replace("\\", "/")).is_file():
+            path = images_dir / name.replace("\\", "/")
+        paths.append(path)
+        if not path.is_file():
+            missing.append(name)
+    if missing:
+        raise FileNotFoundError(
+            f"missing image(s): {len(missing)} of the {len(names)} the model names, expected "
+            f"{', '.join(str((images_dir / n).resolve()) for n in missing[:3])}"
+            f"{' ...' if len(missing) > 3 else ''} (the undistorted images of this model, at the "
+            f"paths its image names give under {images_dir.resolve()})")
+    return paths
+
+
 def _copy_image(src: Path, dst: Path, size: tuple[int, int], jpeg_quality: int, camera_id: int) -> None:
     """JPEG: copy the bytes; anything else: decode and write JPEG. Checks the size (H, W)."""
     from PIL import Image
@@ -471,6 +495,7 @@ def convert(sparse_dir: PathLike, images_dir: PathLike, out: PathLike, *, num_de
     image_ids = _registered_order(model, order)
     names = [model.images[i].name for i in image_ids]
     intrinsics, extrinsics, sizes = _view_cameras(model, image_ids, half_pixel)
+    sources = image_paths(images_dir, names)
     view, point = observations(model, image_ids)
     depths = observation_depths(model.points.xyz, extrinsics, view, point)
     check_observations(depths, view, names, model.paths.get("points3D", "points3D"),
@@ -491,7 +516,7 @@ def convert(sparse_dir: PathLike, images_dir: PathLike, out: PathLike, *, num_de
             views = tqdm(views, desc="colmap -> mvsnet", unit="image")
         for v in views:
             image = model.images[image_ids[v]]
-            _copy_image(images_dir / names[v], tmp / "images" / f"{v:08d}.jpg", sizes[v],
+            _copy_image(sources[v], tmp / "images" / f"{v:08d}.jpg", sizes[v],
                         jpeg_quality, image.camera_id)
             write_cam(tmp / "cams" / f"{v:08d}_cam.txt",
                       Camera(extrinsics[v], intrinsics[v], lo[v], (hi[v] - lo[v]) / (num_depth - 1),
