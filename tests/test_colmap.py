@@ -372,6 +372,31 @@ def test_views_seeing_their_points_behind_them_are_named(caplog):
     assert np.isfinite(hi).all() and counts.tolist() == [2, 1]  # NaN / inf depths ignored
 
 
+def test_far_world_origin_warns_of_float32_rounding(scene, setup, tmp_path, caplog):
+    """Geo-referenced coordinates (origin ~1e6 away): the float32 cams' rounding is warned of."""
+    model, offset = setup["model"], np.array([4.5e5, 5.2e6, 30.0])
+    images = {i: dataclasses.replace(im, tvec=im.tvec - colmap.qvec_to_rotmat(im.qvec) @ offset)
+              for i, im in model.images.items()}
+    points = dataclasses.replace(model.points, xyz=model.points.xyz + offset)
+    far = dataclasses.replace(model, images=images, points=points)
+    sparse_dir = writers.write_model(tmp_path / "sparse", far, ".bin")
+    with caplog.at_level(logging.WARNING, logger="ctmvs_jax.data.colmap"):
+        result = colmap.convert(sparse_dir, setup["images"], tmp_path / "out")
+    assert any("float32" in r.getMessage() and "model_transformer" in r.getMessage()
+               for r in caplog.records)
+    ext = np.stack([far.images[i].extrinsic for i in result.image_ids])
+    k = np.stack([scene.intrinsics[IDS.index(i)] for i in result.image_ids])
+    bound = colmap.float32_pixel_error(k, ext, result.depth_min)
+    local = np.stack([model.images[i].extrinsic for i in result.image_ids])
+    near = colmap.float32_pixel_error(k, local, result.depth_min)
+    assert bound.min() > 0.1 and near.max() < 1e-3
+    # The bound is of the order of what float32 actually costs the points of view 0.
+    x = points.xyz[:50]
+    u64 = np.stack(cam.project(x, k[0], ext[0])[:2], -1)
+    u32 = np.stack(cam.project(x, k[0], ext[0].astype(np.float32).astype(np.float64))[:2], -1)
+    assert 0.05 * bound[0] < np.abs(u64 - u32).max() < 2 * bound[0]
+
+
 def test_depth_ranges_options_and_clipping():
     depths = np.concatenate([np.linspace(10, 20, 101), np.linspace(1, 2, 101)])
     view = np.repeat([0, 1], 101)

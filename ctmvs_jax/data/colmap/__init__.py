@@ -14,8 +14,8 @@ The names below are re-exported here (``from ctmvs_jax.data import colmap; colma
 """
 
 from .conversion import (ConversionResult, camera_distance_scale, check_observations, convert,
-                         depth_ranges, image_paths, observation_depths, observations,
-                         pinhole_intrinsic, scaled_model, view_selection)
+                         depth_ranges, float32_pixel_error, image_paths, observation_depths,
+                         observations, pinhole_intrinsic, scaled_model, view_selection)
 from .formats import (MODEL_FILES, POINT2D_DTYPE, read_cameras_binary, read_cameras_text,
                       read_images_binary, read_images_text, read_model, read_points3d_binary,
                       read_points3d_text)
@@ -31,7 +31,7 @@ __all__ = [
     "POINT2D_DTYPE", "read_model", "read_cameras_text", "read_cameras_binary", "read_images_text",
     "read_images_binary", "read_points3d_text", "read_points3d_binary", "pinhole_intrinsic",
     "observations", "observation_depths", "check_observations", "depth_ranges", "view_selection",
-    "image_paths", "camera_distance_scale", "scaled_model", "ConversionResult", "convert",
-    "EXHAUSTIVE_MAX_IMAGES", "GUIDED_MATCHING", "PEAK_THRESHOLD", "SfmError", "SfmResult",
+    "float32_pixel_error", "image_paths", "camera_distance_scale", "scaled_model",
+    "ConversionResult", "convert", "EXHAUSTIVE_MAX_IMAGES", "GUIDED_MATCHING", "PEAK_THRESHOLD", "SfmError", "SfmResult",
     "reconstruct", "require_pycolmap", "main",
 ]

@@ -57,8 +57,9 @@ from .model import (CAMERA_MODEL_IDS, CAMERA_MODELS, SIMPLE_FOCAL_MODELS, Colmap
 logger = logging.getLogger(__name__)
 
 __all__ = ["pinhole_intrinsic", "observations", "observation_depths", "depth_ranges",
-           "check_observations", "view_selection", "image_paths", "camera_distance_scale",
-           "scaled_model", "ConversionResult", "convert", "check_output_folder", "temporary_sibling", "replace_folder"]
+           "check_observations", "float32_pixel_error", "view_selection", "image_paths",
+           "camera_distance_scale", "scaled_model", "ConversionResult", "convert",
+           "check_output_folder", "temporary_sibling", "replace_folder"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -241,6 +242,16 @@ def check_observations(depths: np.ndarray, view: np.ndarray, names: Sequence[str
         logger.warning("%d image(s) see most of their sparse points behind the camera (%s%s): "
                        "expected world-to-camera poses (COLMAP's QW..TZ); were camera-to-world "
                        "ones written?", len(bad), ", ".join(bad[:5]), " ..." if len(bad) > 5 else "")
+
+
+def float32_pixel_error(intrinsics: np.ndarray, extrinsics: np.ndarray,
+                        depth_min: np.ndarray) -> np.ndarray:
+    """Per view, the order of the reprojection error (pixels, ``[V]``) that float32 cams cost
+    at the view's nearest depth: ``focal * |t| * 2**-23 / depth_min``. The cams are written and
+    loaded in float32; a world origin far from the scene (geo-referenced coordinates: UTM,
+    ECEF) makes ``|t|`` large and its rounding visible."""
+    focal = np.maximum(np.abs(intrinsics[:, 0, 0]), np.abs(intrinsics[:, 1, 1]))
+    return focal * np.linalg.norm(extrinsics[:, :3, 3], axis=-1) * 2.0 ** -23 / depth_min
 
 
 def view_selection(xyz: np.ndarray, view: np.ndarray, point: np.ndarray, centers: np.ndarray,
@@ -502,6 +513,13 @@ def convert(sparse_dir: PathLike, images_dir: PathLike, out: PathLike, *, num_de
                        len(model.points))
     lo, hi, fallback, counts = depth_ranges(depths, view, len(image_ids), percentiles, margin,
                                             min_points, names, outlier_tail)
+    error = float32_pixel_error(intrinsics, extrinsics, lo)
+    if error.max() > 0.1:
+        logger.warning("the cams are float32 and the world origin is far from the cameras "
+                       "(translations up to %.6g, depths from %.6g): up to ~%.2g px of rounding "
+                       "(geo-referenced coordinates?); move the origin near the scene first, e.g. "
+                       "'colmap model_transformer'", np.abs(extrinsics[:, :3, 3]).max(), lo.min(),
+                       error.max())
     scores = view_selection(model.points.xyz, view, point, cam.camera_centers(extrinsics))
     pairs = cam.select_views(scores, max_sources)
 
