@@ -152,6 +152,13 @@ def test_image_names_keep_their_inner_spaces(tmp_path):
     images = tmp_path / "images.txt"
     images.write_text("1 1 0 0 0 0 0 0 1 sub dir/my  photo 1.png  \r\n\r\n")
     assert colmap.read_images_text(images)[1].name == "sub dir/my  photo 1.png"
+    images.write_text("1 1 0 0 0 0 0 0 1 a.png\n2 1 0 0 0 0 0 0 1 b c.png\n")  # no POINTS2D lines
+    with pytest.raises(io.MVSFormatError, match=r"images.txt:2: expected 'X Y POINT3D_ID' triples "
+                                                r"for image 1 .*\(each image line is followed by"):
+        colmap.read_images_text(images)
+    images.write_text("1 1 0 0 0 0 0 0 1 a.png\n2 1 0 0 0 0 0 0 1 b.png\n")  # 10 fields
+    with pytest.raises(io.MVSFormatError, match=r"images.txt:2: .*each image line is followed by"):
+        colmap.read_images_text(images)
 
 
 def test_invalid_models_name_the_file_and_what_was_expected(tmp_path):

@@ -131,11 +131,13 @@ def read_images_text(path: PathLike) -> dict[int, ColmapImage]:
         points = lines[k][1].split() if k < len(lines) else []
         points_no = lines[k][0] if k < len(lines) else lineno + 1
         k += 1
+        hint = " (each image line is followed by its POINTS2D line, empty when it has none)"
         if len(points) % 3:
             raise MVSFormatError(path, points_no, f"expected 'X Y POINT3D_ID' triples for image "
-                                                  f"{image_id} ({name}), got {len(points)} fields")
+                                                  f"{image_id} ({name}), got {len(points)} "
+                                                  f"fields{hint}")
         values = np.array(_numbers(path, points_no, points, float,
-                                   f"'X Y POINT3D_ID' numbers for image {image_id}"),
+                                   f"'X Y POINT3D_ID' numbers for image {image_id}{hint}"),
                           np.float64).reshape(-1, 3)
         images[image_id] = ColmapImage(image_id, pose[:4], pose[4:], camera_id, name,
                                        values[:, :2], values[:, 2].astype(np.int64))
