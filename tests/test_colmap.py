@@ -7,6 +7,7 @@ import dataclasses
 import json
 import logging
 import shutil
+import struct
 
 import numpy as np
 import pytest
@@ -132,6 +133,112 @@ def test_text_and_binary_format_errors(setup, tmp_path):
     assert len(parsed[1].xys) == 0 and parsed[2].point3d_ids.tolist() == [-1]
 
 
+
+@pytest.mark.parametrize("encode", [lambda t: b"\xef\xbb\xbf" + t.encode(),
+                                    lambda t: t.encode("utf-16"),
+                                    lambda t: t.replace("\n# ", "\n  # ").encode()],
+                         ids=["utf8-bom", "utf16-bom", "indented-comment"])
+def test_text_models_as_other_tools_write_them(setup, encode, tmp_path):
+    """Windows tools' byte-order marks and indented comments (COLMAP skips those too)."""
+    for name in colmap.MODEL_FILES:
+        text = (setup["txt"] / f"{name}.txt").read_text(encoding="utf-8")
+        (tmp_path / f"{name}.txt").write_bytes(encode(text))
+    back = colmap.read_model(tmp_path)
+    assert back.cameras == setup["model"].cameras and back.images == setup["model"].images
+    assert back.points == setup["model"].points
+
+
+def test_image_names_keep_their_inner_spaces(tmp_path):
+    images = tmp_path / "images.txt"
+    images.write_text("1 1 0 0 0 0 0 0 1 sub dir/my  photo 1.png  \r\n\r\n")
+    assert colmap.read_images_text(images)[1].name == "sub dir/my  photo 1.png"
+    images.write_text("1 1 0 0 0 0 0 0 1 a.png\n2 1 0 0 0 0 0 0 1 b c.png\n")  # no POINTS2D lines
+    with pytest.raises(io.MVSFormatError, match=r"images.txt:2: expected 'X Y POINT3D_ID' triples "
+                                                r"for image 1 .*\(each image line is followed by"):
+        colmap.read_images_text(images)
+    images.write_text("1 1 0 0 0 0 0 0 1 a.png\n2 1 0 0 0 0 0 0 1 b.png\n")  # 10 fields
+    with pytest.raises(io.MVSFormatError, match=r"images.txt:2: .*each image line is followed by"):
+        colmap.read_images_text(images)
+
+
+def test_invalid_models_name_the_file_and_what_was_expected(tmp_path):
+    bad = tmp_path / "points3D.bin"
+    bad.write_bytes(b"# 3D point list with one line of data per point:\n")  # text saved as .bin
+    with pytest.raises(io.MVSFormatError, match=r"points3D.bin: the header says \d+ points, but "
+                                                r"the 41 bytes after it hold at most 0"):
+        colmap.read_points3d_binary(bad)
+    images = tmp_path / "images.txt"
+    images.write_text("1 1 0 0 0 0 0 0 1 a.png\n\n1 1 0 0 0 0 0 0 1 b.png\n\n")
+    with pytest.raises(io.MVSFormatError, match=r"images.txt:3: image id 1 appears twice"):
+        colmap.read_images_text(images)
+    images.write_text("1 0 0 0 0 0 0 0 1 a.png\n\n")
+    with pytest.raises(io.MVSFormatError, match=r"images.txt:1: image 1: expected a finite pose "
+                                                r"with a non-zero quaternion"):
+        colmap.read_images_text(images)
+    points = tmp_path / "points3D.txt"
+    points.write_text("7 0 0 1 1 2 3 0.5\n7 0 0 2 1 2 3 0.5\n")
+    with pytest.raises(io.MVSFormatError, match=r"points3D.txt: point3D id 7 appears 2 times"):
+        colmap.read_points3d_text(points)
+    camera = colmap.ColmapCamera(4, "PINHOLE", W, H, [0, 100, 48, 32])
+    with pytest.raises(ValueError, match=r"camera 4 in .*cameras.txt \(PINHOLE\): expected finite "
+                                         r"positive focal lengths.*fx 0.0"):
+        colmap.pinhole_intrinsic(camera, tmp_path / "cameras.txt")
+
+
+def test_camera_models_of_colmap_3_12(tmp_path):
+    """Ids 12-17 (pycolmap / COLMAP 3.12+): exact pinholes when distortion-free, else refused."""
+    models = [(12, [100, 48, 32, 0]), (13, [100, 110, 48, 32, 0]), (16, [100, 110, 48, 32, 0, 1.3]),
+              (13, [100, 110, 48, 32, 0.1]), (14, [100, 48, 32]), (15, [100, 110, 48, 32]),
+              (17, [96, 64])]
+    data = struct.pack("<Q", len(models)) + b"".join(
+        struct.pack("<iiQQ", k, model_id, W, H) + np.array(params, "<f8").tobytes()
+        for k, (model_id, params) in enumerate(models))
+    (tmp_path / "cameras.bin").write_bytes(data)
+    cameras = colmap.read_cameras_binary(tmp_path / "cameras.bin")
+    assert [c.model for c in cameras.values()] == ["SIMPLE_DIVISION", "DIVISION", "EUCM", "DIVISION",
+                                                  "SIMPLE_FISHEYE", "FISHEYE", "EQUIRECTANGULAR"]
+    np.testing.assert_allclose(colmap.pinhole_intrinsic(cameras[0]), [[100, 0, 47.5], [0, 100, 31.5], [0, 0, 1]])
+    for k in (1, 2):
+        np.testing.assert_allclose(colmap.pinhole_intrinsic(cameras[k]),
+                                   [[100, 0, 47.5], [0, 110, 31.5], [0, 0, 1]])
+    for k, what in ((3, r"distortion parameters \[0.1\]"), (4, "fisheye or spherical"),
+                    (6, "fisheye or spherical")):
+        with pytest.raises(colmap.UnsupportedCameraError, match=f"camera {k} .*{what}.*image_undistorter"):
+            colmap.pinhole_intrinsic(cameras[k])
+
+
+def test_pycolmap_written_rig_model_reads_as_pycolmap_has_it(tmp_path):
+    """A COLMAP 3.12+ model (two rigs of two cameras: rigs/frames files beside the three) written
+    by pycolmap, binary and text: every camera, pose, keypoint and track as pycolmap has them."""
+    pycolmap = pytest.importorskip("pycolmap")
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs, options.num_cameras_per_rig, options.num_frames_per_rig = 2, 2, 3
+    options.num_points3D, options.camera_model_id = 50, pycolmap.CameraModelId.PINHOLE
+    options.camera_params = [100.0, 110.0, 48.0, 32.0]
+    rec = pycolmap.synthesize_dataset(options)
+    for kind in ("binary", "text"):
+        (tmp_path / kind).mkdir()
+        getattr(rec, f"write_{kind}")(str(tmp_path / kind))
+        assert (tmp_path / kind / ("rigs.bin" if kind == "binary" else "rigs.txt")).is_file()
+        model = colmap.read_model(tmp_path / kind)
+        assert {i: (c.model, c.width, c.height, c.params.tolist()) for i, c in model.cameras.items()} \
+            == {i: (c.model.name, c.width, c.height, c.params.tolist()) for i, c in rec.cameras.items()}
+        assert sorted(model.images) == sorted(rec.images)
+        for image_id, image in rec.images.items():
+            ours = model.images[image_id]
+            assert (ours.name, ours.camera_id) == (image.name, image.camera_id)
+            np.testing.assert_allclose(ours.extrinsic[:3], image.cam_from_world().matrix(), atol=1e-12)
+            assert ours.point3d_ids.tolist() == [p.point3D_id if p.has_point3D() else -1
+                                                 for p in image.points2D]
+        pts = model.points
+        for row, point_id in enumerate(pts.ids):
+            point = rec.points3D[int(point_id)]
+            np.testing.assert_array_equal(pts.xyz[row], point.xyz)
+            a, b = pts.track_offsets[row:row + 2]
+            assert list(zip(pts.track_image_ids[a:b], pts.track_point2d_idx[a:b])) == \
+                [(e.image_id, e.point2D_idx) for e in point.track.elements]
+
+
 # ---------------------------------------------------------------------------------------------- conversion
 
 def test_output_layout_and_cams(scene, setup, converted):
@@ -251,6 +358,52 @@ def test_sparse_view_falls_back_to_the_global_range(scene, sparse, setup, tmp_pa
     assert np.mean((gt >= result.depth_min[4]) & (gt <= result.depth_max[4])) >= 0.99
 
 
+def test_model_without_points_in_front_is_refused_naming_points3d(scene, setup, tmp_path):
+    empty = dataclasses.replace(setup["model"], points=colmap.Points3D.empty())
+    sparse_dir = writers.write_model(tmp_path / "sparse", empty, ".bin")
+    with pytest.raises(ValueError, match=r"points3D.bin: 0 3D points.*none in front.*"
+                                         r"point_triangulator"):
+        colmap.convert(sparse_dir, setup["images"], tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
+def test_views_seeing_their_points_behind_them_are_named(caplog):
+    depths = np.array([5.0, 6.0, -5.0, -6.0, 7.0, np.nan, np.inf])
+    view = np.array([0, 0, 1, 1, 1, 0, 0])
+    with caplog.at_level(logging.WARNING, logger="ctmvs_jax.data.colmap"):
+        colmap.check_observations(depths, view, ["a.png", "b.png"], "points3D.bin", 4)
+    [record] = caplog.records
+    assert "1 image(s)" in record.getMessage() and "b.png" in record.getMessage()
+    assert "a.png" not in record.getMessage() and "camera-to-world" in record.getMessage()
+    lo, hi, _, counts = colmap.depth_ranges(depths, view, 2, min_points=1)
+    assert np.isfinite(hi).all() and counts.tolist() == [2, 1]  # NaN / inf depths ignored
+
+
+def test_far_world_origin_warns_of_float32_rounding(scene, setup, tmp_path, caplog):
+    """Geo-referenced coordinates (origin ~1e6 away): the float32 cams' rounding is warned of."""
+    model, offset = setup["model"], np.array([4.5e5, 5.2e6, 30.0])
+    images = {i: dataclasses.replace(im, tvec=im.tvec - colmap.qvec_to_rotmat(im.qvec) @ offset)
+              for i, im in model.images.items()}
+    points = dataclasses.replace(model.points, xyz=model.points.xyz + offset)
+    far = dataclasses.replace(model, images=images, points=points)
+    sparse_dir = writers.write_model(tmp_path / "sparse", far, ".bin")
+    with caplog.at_level(logging.WARNING, logger="ctmvs_jax.data.colmap"):
+        result = colmap.convert(sparse_dir, setup["images"], tmp_path / "out")
+    assert any("float32" in r.getMessage() and "model_transformer" in r.getMessage()
+               for r in caplog.records)
+    ext = np.stack([far.images[i].extrinsic for i in result.image_ids])
+    k = np.stack([scene.intrinsics[IDS.index(i)] for i in result.image_ids])
+    bound = colmap.float32_pixel_error(k, ext, result.depth_min)
+    local = np.stack([model.images[i].extrinsic for i in result.image_ids])
+    near = colmap.float32_pixel_error(k, local, result.depth_min)
+    assert bound.min() > 0.1 and near.max() < 1e-3
+    # The bound is of the order of what float32 actually costs the points of view 0.
+    x = points.xyz[:50]
+    u64 = np.stack(cam.project(x, k[0], ext[0])[:2], -1)
+    u32 = np.stack(cam.project(x, k[0], ext[0].astype(np.float32).astype(np.float64))[:2], -1)
+    assert 0.05 * bound[0] < np.abs(u64 - u32).max() < 2 * bound[0]
+
+
 def test_depth_ranges_options_and_clipping():
     depths = np.concatenate([np.linspace(10, 20, 101), np.linspace(1, 2, 101)])
     view = np.repeat([0, 1], 101)
@@ -362,6 +515,17 @@ def test_missing_files_name_the_full_path(setup, tmp_path):
         colmap.convert(setup["txt"], images, tmp_path / "out")
     assert str((images / NAMES[6]).resolve()) in str(info.value)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["images", "sparse"]
+
+
+def test_image_paths_windows_separators_and_all_missing_at_once(tmp_path):
+    (tmp_path / "cam0").mkdir()
+    (tmp_path / "cam0" / "0001.png").write_bytes(b"")
+    (tmp_path / "a b.png").write_bytes(b"")
+    assert colmap.image_paths(tmp_path, ["cam0\\0001.png", "a b.png"]) == [
+        tmp_path / "cam0" / "0001.png", tmp_path / "a b.png"]
+    with pytest.raises(FileNotFoundError, match=r"missing image\(s\): 4 of the 5 .*cam1/x.png, "
+                                                r".*y.png, .*z.png \.\.\."):
+        colmap.image_paths(tmp_path, ["a b.png", "cam1/x.png", "y.png", "z.png", "w.png"])
 
 
 def test_wrong_image_size_is_a_clear_error(setup, tmp_path):

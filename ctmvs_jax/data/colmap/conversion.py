@@ -57,8 +57,9 @@ from .model import (CAMERA_MODEL_IDS, CAMERA_MODELS, SIMPLE_FOCAL_MODELS, Colmap
 logger = logging.getLogger(__name__)
 
 __all__ = ["pinhole_intrinsic", "observations", "observation_depths", "depth_ranges",
-           "view_selection", "camera_distance_scale", "scaled_model", "ConversionResult",
-           "convert", "check_output_folder", "temporary_sibling", "replace_folder"]
+           "check_observations", "float32_pixel_error", "view_selection", "image_paths",
+           "camera_distance_scale", "scaled_model", "ConversionResult", "convert",
+           "check_output_folder", "temporary_sibling", "replace_folder"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -78,8 +79,8 @@ def pinhole_intrinsic(camera: ColmapCamera, source: PathLike | None = None,
     model = CAMERA_MODELS[CAMERA_MODEL_IDS[camera.model]]
     where = f" in {Path(source).resolve()}" if source is not None else ""
     if model.distortion is None or np.any(camera.params[list(model.distortion)] != 0):
-        what = ("a fisheye model" if model.distortion is None else
-                f"distortion parameters {camera.params[list(model.distortion)].tolist()}")
+        what = ("a fisheye or spherical (non-perspective) projection" if model.distortion is None
+                else f"distortion parameters {camera.params[list(model.distortion)].tolist()}")
         raise UnsupportedCameraError(
             f"camera {camera.id}{where} is {model.name} with {what}: only PINHOLE and "
             f"SIMPLE_PINHOLE cameras (undistorted images) can be converted. Undistort first: "
@@ -91,6 +92,10 @@ def pinhole_intrinsic(camera: ColmapCamera, source: PathLike | None = None,
         cx, cy = p[1], p[2]
     else:
         fx, fy, cx, cy = p[:4]
+    if not (np.isfinite([fx, fy, cx, cy]).all() and fx > 0 and fy > 0):
+        raise ValueError(f"camera {camera.id}{where} ({model.name}): expected finite positive "
+                         f"focal lengths and a finite principal point, got fx {fx}, fy {fy}, "
+                         f"cx {cx}, cy {cy}")
     shift = 0.5 if half_pixel else 0.0
     return np.array([[fx, 0.0, cx - shift], [0.0, fy, cy - shift], [0.0, 0.0, 1.0]])
 
@@ -176,7 +181,8 @@ def depth_ranges(depths: np.ndarray, view: np.ndarray, num_views: int,
     """Per-view depth ranges from the depths of the observed sparse points.
 
     Args:
-      depths: ``[T]`` camera-z depth of each observation (non-positive ones are ignored);
+      depths: ``[T]`` camera-z depth of each observation (non-positive and non-finite ones are
+        ignored);
       view: int ``[T]`` the view of each; num_views: ``V``.
       percentiles: ``(low, high)`` in [0, 100]; margin: relative widening (``lo * (1 - m)``,
         ``hi * (1 + m)``); the result is clipped to stay positive.
@@ -194,7 +200,7 @@ def depth_ranges(depths: np.ndarray, view: np.ndarray, num_views: int,
     if margin < 0:
         raise ValueError(f"depth_ranges: expected a non-negative margin, got {margin}")
     depths, view = np.asarray(depths, np.float64), np.asarray(view, np.int64)
-    front = depths > 0
+    front = np.isfinite(depths) & (depths > 0)
     depths, view = depths[front], view[front]
     if depths.size == 0:
         raise ValueError("depth_ranges: no sparse point lies in front of any camera; expected a "
@@ -214,6 +220,38 @@ def depth_ranges(depths: np.ndarray, view: np.ndarray, num_views: int,
         else:
             lo[v], hi[v] = _widened(group, (lo_p, hi_p), margin, outlier_tail)
     return lo, hi, fallback, counts
+
+
+def check_observations(depths: np.ndarray, view: np.ndarray, names: Sequence[str],
+                       points_file: PathLike | str, num_points: int) -> None:
+    """Refuse a model whose points no view sees in front of it (``depths [T]`` of the views
+    ``view [T]`` of :func:`observations`), naming ``points_file``; warn naming the images that see
+    most of their points behind them (COLMAP keeps none there: camera-to-world poses written
+    where world-to-camera ones belong?)."""
+    depths, view = np.asarray(depths, np.float64), np.asarray(view, np.int64)
+    front = np.isfinite(depths) & (depths > 0)
+    if not front.any():
+        raise ValueError(f"{points_file}: {num_points} 3D points, {len(depths)} observations by "
+                         f"the {len(names)} registered images, none in front of its camera; "
+                         f"expected a model with triangulated points (for known poses: 'colmap "
+                         f"point_triangulator')")
+    behind = np.bincount(view[~front], minlength=len(names))
+    total = np.bincount(view, minlength=len(names))
+    bad = [names[v] for v in np.nonzero(behind * 2 > total)[0]]
+    if bad:
+        logger.warning("%d image(s) see most of their sparse points behind the camera (%s%s): "
+                       "expected world-to-camera poses (COLMAP's QW..TZ); were camera-to-world "
+                       "ones written?", len(bad), ", ".join(bad[:5]), " ..." if len(bad) > 5 else "")
+
+
+def float32_pixel_error(intrinsics: np.ndarray, extrinsics: np.ndarray,
+                        depth_min: np.ndarray) -> np.ndarray:
+    """Per view, the order of the reprojection error (pixels, ``[V]``) that float32 cams cost
+    at the view's nearest depth: ``focal * |t| * 2**-23 / depth_min``. The cams are written and
+    loaded in float32; a world origin far from the scene (geo-referenced coordinates: UTM,
+    ECEF) makes ``|t|`` large and its rounding visible."""
+    focal = np.maximum(np.abs(intrinsics[:, 0, 0]), np.abs(intrinsics[:, 1, 1]))
+    return focal * np.linalg.norm(extrinsics[:, :3, 3], axis=-1) * 2.0 ** -23 / depth_min
 
 
 def view_selection(xyz: np.ndarray, view: np.ndarray, point: np.ndarray, centers: np.ndarray,
@@ -353,6 +391,30 @@ def _view_cameras(model: ColmapModel, image_ids: Sequence[int], half_pixel: bool
     return np.stack(intr), np.stack(extr), sizes
 
 
+def image_paths(images_dir: Path, names: Sequence[str]) -> list[Path]:
+    """The file of each COLMAP image name under ``images_dir``, all checked before any is copied.
+
+    A name with Windows separators (``cam0\\0001.png``, as models written on Windows may hold)
+    that is not found as it is, is looked up with ``/``. Raises one ``FileNotFoundError``
+    naming the folder, how many are missing and the first few.
+    """
+    paths, missing = [], []
+    for name in names:
+        path = images_dir / name
+        if not path.is_file() and "\\" in name and (images_dir / name.replace("\\", "/")).is_file():
+            path = images_dir / name.replace("\\", "/")
+        paths.append(path)
+        if not path.is_file():
+            missing.append(name)
+    if missing:
+        raise FileNotFoundError(
+            f"missing image(s): {len(missing)} of the {len(names)} the model names, expected "
+            f"{', '.join(str((images_dir / n).resolve()) for n in missing[:3])}"
+            f"{' ...' if len(missing) > 3 else ''} (the undistorted images of this model, at the "
+            f"paths its image names give under {images_dir.resolve()})")
+    return paths
+
+
 def _copy_image(src: Path, dst: Path, size: tuple[int, int], jpeg_quality: int, camera_id: int) -> None:
     """JPEG: copy the bytes; anything else: decode and write JPEG. Checks the size (H, W)."""
     from PIL import Image
@@ -444,10 +506,20 @@ def convert(sparse_dir: PathLike, images_dir: PathLike, out: PathLike, *, num_de
     image_ids = _registered_order(model, order)
     names = [model.images[i].name for i in image_ids]
     intrinsics, extrinsics, sizes = _view_cameras(model, image_ids, half_pixel)
+    sources = image_paths(images_dir, names)
     view, point = observations(model, image_ids)
     depths = observation_depths(model.points.xyz, extrinsics, view, point)
+    check_observations(depths, view, names, model.paths.get("points3D", "points3D"),
+                       len(model.points))
     lo, hi, fallback, counts = depth_ranges(depths, view, len(image_ids), percentiles, margin,
                                             min_points, names, outlier_tail)
+    error = float32_pixel_error(intrinsics, extrinsics, lo)
+    if error.max() > 0.1:
+        logger.warning("the cams are float32 and the world origin is far from the cameras "
+                       "(translations up to %.6g, depths from %.6g): up to ~%.2g px of rounding "
+                       "(geo-referenced coordinates?); move the origin near the scene first, e.g. "
+                       "'colmap model_transformer'", np.abs(extrinsics[:, :3, 3]).max(), lo.min(),
+                       error.max())
     scores = view_selection(model.points.xyz, view, point, cam.camera_centers(extrinsics))
     pairs = cam.select_views(scores, max_sources)
 
@@ -462,7 +534,7 @@ def convert(sparse_dir: PathLike, images_dir: PathLike, out: PathLike, *, num_de
             views = tqdm(views, desc="colmap -> mvsnet", unit="image")
         for v in views:
             image = model.images[image_ids[v]]
-            _copy_image(images_dir / names[v], tmp / "images" / f"{v:08d}.jpg", sizes[v],
+            _copy_image(sources[v], tmp / "images" / f"{v:08d}.jpg", sizes[v],
                         jpeg_quality, image.camera_id)
             write_cam(tmp / "cams" / f"{v:08d}_cam.txt",
                       Camera(extrinsics[v], intrinsics[v], lo[v], (hi[v] - lo[v]) / (num_depth - 1),
