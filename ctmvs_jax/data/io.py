@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import re
 from dataclasses import dataclass
 from importlib import resources
 from io import BytesIO

@@ -32,6 +32,7 @@ __all__ = [
     "read_images_binary", "read_points3d_text", "read_points3d_binary", "pinhole_intrinsic",
     "observations", "observation_depths", "check_observations", "depth_ranges", "view_selection",
     "float32_pixel_error", "image_paths", "camera_distance_scale", "scaled_model",
-    "ConversionResult", "convert", "EXHAUSTIVE_MAX_IMAGES", "GUIDED_MATCHING", "PEAK_THRESHOLD", "SfmError", "SfmResult",
+    "ConversionResult", "convert", "EXHAUSTIVE_MAX_IMAGES", "GUIDED_MATCHING", "PEAK_THRESHOLD",
+    "SfmError", "SfmResult",
     "reconstruct", "require_pycolmap", "main",
 ]

@@ -15,8 +15,9 @@ All little-endian when binary:
 
 COLMAP 3.12+ also writes ``rigs`` and ``frames`` files; they are not read: each image's line
 holds its camera's composed pose (``cam_from_world`` = sensor-from-rig x rig-from-world), also
-in multi-camera rigs, and only registered images are written. Writers are not part of the package (nothing here writes COLMAP models;
-the tests have their own, ``tests/colmap_writers.py``).
+in multi-camera rigs, and only registered images are written. Writers are not part of the
+package (nothing here writes COLMAP models; the tests have their own,
+``tests/colmap_writers.py``).
 """
 
 from __future__ import annotations
