@@ -225,6 +225,13 @@ def test_voxel_downsample_averages_per_voxel():
     np.testing.assert_allclose(sorted(map(tuple, out)), [(0.2, 0.2, 0.2), (1.2, 0.0, 0.0)])
 
 
+def test_voxel_downsample_grid_is_open3d_s():
+    # Open3D anchors the grid half a voxel below the minimum: 0.0 and 0.6 fall in two voxels
+    # (a grid at the minimum would average them into one at 0.3)
+    pts = np.array([[0.0, 0.0, 0.0], [0.6, 0.0, 0.0], [1.4, 0.0, 0.0]])
+    np.testing.assert_allclose(metrics.voxel_downsample(pts, 1.0), [[0.0, 0, 0], [1.0, 0, 0]])
+
+
 def test_voxel_downsample_and_fscore_with_a_far_stray_point():
     # one stray point 1e9 from the rest: the voxel grid has more cells than an int64 counts
     pts = np.array([[0.1, 0.1, 0.1], [0.3, 0.3, 0.3], [1.2, 0.0, 0.0], [1e9, 1e9, 1e9]])

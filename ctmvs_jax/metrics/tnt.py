@@ -1,6 +1,8 @@
 """The Tanks-and-Temples F-score (numpy + scipy, no JAX): precision / recall of the
 reconstruction against the GT cloud at a distance threshold ``tau``, as the T&T toolbox's
-``EvaluateHisto`` (see :func:`tnt_fscore` for the differences: an axis-aligned crop box)."""
+``EvaluateHisto`` (see :func:`tnt_fscore` for the differences: an axis-aligned crop box). The
+whole official protocol (polygon crop, trajectory alignment, ICP, histograms) is
+:mod:`ctmvs_jax.metrics.tnt_toolbox`, built on these functions."""
 
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ import numpy as np
 
 from .neighbors import finite_cloud, nearest_distances
 
-__all__ = ["FScore", "voxel_downsample", "tnt_fscore"]
+__all__ = ["FScore", "voxel_downsample", "fscore_from_distances", "tnt_fscore"]
 
 
 class FScore(NamedTuple):
@@ -23,12 +25,13 @@ class FScore(NamedTuple):
 
 
 def voxel_downsample(points, voxel_size: float) -> np.ndarray:
-    """Mean of the points in each occupied voxel of side ``voxel_size`` (grid anchored at the
-    cloud's minimum corner, like Open3D's ``voxel_down_sample``) -> ``[M, 3]``."""
+    """Mean of the points in each occupied voxel of side ``voxel_size`` -> ``[M, 3]``; the grid
+    is anchored half a voxel below the cloud's minimum corner, as Open3D's
+    ``VoxelDownSample`` (``voxel_min_bound = GetMinBound() - voxel_size / 2``)."""
     points = np.asarray(points, np.float64).reshape(-1, 3)
     if len(points) == 0 or voxel_size <= 0:
         return points
-    keys = np.floor((points - points.min(0)) / voxel_size).astype(np.int64)
+    keys = np.floor((points - (points.min(0) - 0.5 * voxel_size)) / voxel_size).astype(np.int64)
     dims = keys.max(0) + 1
     if float(np.prod(dims.astype(np.float64))) < 2.0 ** 62:  # one int64 key per voxel
         _, inverse, counts = np.unique(np.ravel_multi_index(keys.T, dims), return_inverse=True,
@@ -38,6 +41,17 @@ def voxel_downsample(points, voxel_size: float) -> np.ndarray:
     inverse = inverse.reshape(-1)
     sums = np.stack([np.bincount(inverse, weights=points[:, k]) for k in range(3)], axis=1)
     return sums / counts[:, None]
+
+
+def fscore_from_distances(source_to_gt, gt_to_source, tau: float) -> FScore:
+    """Precision = fraction of ``source_to_gt`` distances below ``tau`` (strict ``<``), recall =
+    the same of ``gt_to_source``, F = 2PR / (P + R) (0 when either side is empty or P + R = 0)."""
+    d_src, d_gt = np.asarray(source_to_gt).reshape(-1), np.asarray(gt_to_source).reshape(-1)
+    if len(d_src) == 0 or len(d_gt) == 0:
+        return FScore(0.0, 0.0, 0.0)
+    precision, recall = float(np.mean(d_src < tau)), float(np.mean(d_gt < tau))
+    fscore = 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
+    return FScore(precision, recall, fscore)
 
 
 def tnt_fscore(points, gt_points, tau: float, transform=None, crop_bbox=None,
@@ -67,7 +81,5 @@ def tnt_fscore(points, gt_points, tau: float, transform=None, crop_bbox=None,
     gt = voxel_downsample(gt, voxel)
     if len(src) == 0 or len(gt) == 0:
         return FScore(0.0, 0.0, 0.0)
-    precision = float(np.mean(nearest_distances(src, gt, math.inf, workers) < tau))
-    recall = float(np.mean(nearest_distances(gt, src, math.inf, workers) < tau))
-    fscore = 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
-    return FScore(precision, recall, fscore)
+    return fscore_from_distances(nearest_distances(src, gt, math.inf, workers),
+                                 nearest_distances(gt, src, math.inf, workers), tau)
