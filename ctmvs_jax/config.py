@@ -424,8 +424,8 @@ class EvalConfig:
       batch_per_device: reference views per device in one forward.
       previews: write PNG previews of depth and confidence.
       stage_previews: also preview the three stage confidences.
-      tnt_tau: Tanks and Temples F-score threshold (None = no F-score; needs
-        ``{scene}/{scene}.ply``).
+      tnt_tau: Tanks and Temples F-score threshold (needs ``{scene}/{scene}.ply``; None = the
+        toolbox's per-scene tau for the training scenes, no F-score for the others).
       random_seed: seed of the random weights used when no checkpoint is given.
       num_views: views per depth map in evaluation (reference + sources; None = the training
         ``data.num_views``); :func:`evaluation_config` applies it.

@@ -9,7 +9,8 @@
 - :func:`fuse_scene`: the written outputs read back, as the official ``filter_depth`` does, fused
   with :func:`ctmvs_jax.fusion.fuse`.
 - :func:`scene_depth_metrics`, :func:`evaluate_dtu_scan`: depth-map errors against GT depth; DTU
-  cloud metrics (:mod:`ctmvs_jax.metrics`).
+  cloud metrics (:mod:`ctmvs_jax.metrics`); T&T scenes with the toolbox files get the official
+  protocol (:mod:`ctmvs_jax.metrics.tnt_toolbox`), the trajectory from the written cams.
 - :func:`run_evaluation`: all of it for every scan of a data set, with ``eval_summary.json``;
   ``run_inference=False`` reuses depth maps after :func:`ctmvs_jax.scene_outputs.verify_scan`
   and reports the provenance their manifests record.
@@ -314,7 +315,8 @@ def _cloud_metrics(kind: str, scan: str, ply_path: Path, data_root: Path, gt_roo
 
     DTU scans with the official SampleSet are deferred (family ``"dtu_official"``, result
     ``{"scan": name}``) to :func:`ctmvs_jax.metrics.evaluate_dtu_scans`, which runs them in
-    parallel.
+    parallel. T&T: tau is ``tnt_tau`` or the toolbox's per-scene tau; the toolbox protocol runs
+    where ``{scene}.json`` and ``{scene}_trans.txt`` lie beside the GT cloud.
     """
     from ctmvs_jax import metrics
     from ctmvs_jax.ply import read_ply
@@ -328,13 +330,58 @@ def _cloud_metrics(kind: str, scan: str, ply_path: Path, data_root: Path, gt_roo
         return None
     gt_path = data_root / scan / f"{scan}.ply"
     if kind == "tnt" and gt_path.is_file():
-        if tnt_tau is None:
+        tau = tnt_tau if tnt_tau is not None else metrics.TNT_TRAINING_TAU.get(scan)
+        if tau is None:
             logger.warning("%s: GT cloud %s found; pass tnt_tau (--tnt-tau) for the F-score",
                            scan, gt_path)
             return None
-        score = metrics.tnt_fscore(read_ply(ply_path)[0], read_ply(gt_path)[0], tau=tnt_tau)
-        return "tnt", scan, {**score._asdict(), "tau": tnt_tau}
+        tau_from = "tnt_tau" if tnt_tau is not None else "the toolbox's per-scene tau"
+        if metrics.toolbox_files(gt_path.parent, scan) is not None:
+            result = _tnt_toolbox_metrics(scan, ply_path, gt_path.parent, tau)
+            return "tnt", scan, {**result, "tau_from": tau_from}
+        score = metrics.tnt_fscore(read_ply(ply_path)[0], read_ply(gt_path)[0], tau=tau)
+        return "tnt", scan, {**score._asdict(), "tau": tau, "tau_from": tau_from,
+                             "protocol": "F-score only (no crop file / trans.txt: no crop, no "
+                                         "alignment)"}
     return None
+
+
+def _camera_centres(scan_dir: Path) -> np.ndarray | None:
+    """Centres ``[V, 3]`` of the written cams (``cams/{vid:08}_cam.txt``, world-to-camera) of
+    the views with depth maps, in view-id order; None if there are none."""
+    views = so.written_views(scan_dir)
+    if not views:
+        return None
+    centres = []
+    for view in views:
+        cam = mvs_io.read_cam(scan_dir / "cams" / f"{view:08d}_cam.txt", require_sweep=False)
+        centres.append(np.linalg.inv(np.asarray(cam.extrinsic, np.float64))[:3, 3])
+    return np.stack(centres)
+
+
+def _tnt_toolbox_metrics(scan: str, ply_path: Path, gt_dir: Path, tau: float) -> dict:
+    """The official T&T protocol (:func:`ctmvs_jax.metrics.evaluate_tnt_scene`) for one scene,
+    our trajectory from the written cams of ``ply_path.parent / scan``; the cumulative
+    histograms go to ``{scan}_tnt_histograms.json`` next to the cloud."""
+    from ctmvs_jax import metrics
+    from ctmvs_jax.ply import read_ply
+
+    centres = _camera_centres(ply_path.parent / scan)
+    result = metrics.evaluate_tnt_scene(read_ply(ply_path)[0], gt_dir, scan, tau, centres=centres)
+    if "skipped" in result["alignment"]:
+        logger.warning("%s: T&T trajectory alignment skipped, ICP starts from %s_trans.txt: %s",
+                       scan, scan, result["alignment"])
+    histograms = result.pop("histograms")
+    hist_path = ply_path.parent / f"{scan}_tnt_histograms.json"
+    write_json(hist_path, {"scene": scan, "tau": tau, "bins": "np.arange(0, 5 tau, tau / 100)",
+                           "cum_source": "fraction of reconstructed points within each edge "
+                                         "(precision side)",
+                           "cum_target": "fraction of GT points (recall side)", **histograms})
+    result["histograms_file"] = os.fspath(hist_path)
+    logger.info("%s: T&T toolbox protocol (%s): precision %.4f, recall %.4f, F %.4f at tau %g",
+                scan, result["alignment"], result["precision"], result["recall"],
+                result["fscore"], tau)
+    return result
 
 
 def _save_metric_tables(out_dir: Path, config: Config, families: Mapping[str, dict],
@@ -349,7 +396,8 @@ def _save_metric_tables(out_dir: Path, config: Config, families: Mapping[str, di
     elif families.get("tnt"):
         files["metrics"] = metrics.save_results(
             out_dir, families["tnt"], name="metrics",
-            title=f"Tanks and Temples F-score (tau={tnt_tau})")
+            title="Tanks and Temples F-score (tau: "
+                  f"{'per scene' if tnt_tau is None else tnt_tau})")
     if depth_results:
         files["depth_metrics"] = metrics.save_results(
             out_dir, depth_results, name="depth_metrics", title="Depth-map errors against GT depth")
@@ -398,7 +446,11 @@ def run_evaluation(config: Config, out_dir: str | os.PathLike, *, variables: Map
     ``mvsnet{NNN}_l3.ply`` (DTU) or ``{scan}.ply``; ``metrics.json`` / ``metrics.md`` (DTU: the
     official protocol when ``dtu_eval_root`` holds the SampleSet, the bounding-box variant when
     only the GT clouds ``Points/stl`` exist -- by default looked for under the data root, as the
-    synthetic scenes have them; T&T: F-score at ``tnt_tau`` against ``{scene}/{scene}.ply``),
+    synthetic scenes have them; T&T: against ``{scene}/{scene}.ply`` at ``tnt_tau``, default the
+    toolbox's per-scene tau for the training scenes; with ``{scene}.json`` and
+    ``{scene}_trans.txt`` beside it the official toolbox protocol -- crop, trajectory alignment
+    with ``{scene}_COLMAP_SfM.log`` against the written cams, ICP -- and
+    ``{scene}_tnt_histograms.json``; otherwise the F-score alone, unaligned and uncropped),
     ``depth_metrics.json`` / ``.md`` where GT depth maps exist, and ``eval_summary.json``
     (settings, provenance, timings, points per scan).
 

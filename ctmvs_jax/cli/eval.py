@@ -94,7 +94,9 @@ def build_parser(preset: str = DEFAULT_PRESET) -> argparse.ArgumentParser:
                    help="DTU SampleSet 'MVS Data' folder (ObsMask/, Points/stl/) for the official "
                         "metrics (default: the data root, if it holds Points/stl)")
     p.add_argument("--tnt-tau", type=float,
-                   help="T&T F-score threshold (eval.tnt_tau; needs {scene}/{scene}.ply)")
+                   help="T&T F-score threshold (eval.tnt_tau; needs {scene}/{scene}.ply; default "
+                        "for the training scenes: the toolbox's per-scene tau; with "
+                        "{scene}.json + {scene}_trans.txt the official toolbox protocol)")
     p.add_argument("--batch-per-device", type=int,
                    help="reference views per device (eval.batch_per_device)")
     p.add_argument("--seed", type=int,
