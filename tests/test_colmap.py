@@ -291,8 +291,8 @@ def test_depth_range_is_percentiles_with_margin(converted, scene, sparse):
 
 def test_pair_is_the_view_selection_ranking(scene, sparse, converted):
     points, vis = sparse
-    expected = cam.select_views(
-        cam.view_selection_scores(points, vis, cam.camera_centers(scene.extrinsics)), 10)
+    centers = cam.camera_centers(scene.extrinsics)
+    expected = cam.select_views(cam.view_selection_scores(points, vis, centers), 10, centers)
     pairs = io.read_pair(converted["txt"].out / "pair.txt")
     assert len(pairs) == V
     for (ref, srcs, scores), (eref, esrcs, escores) in zip(pairs, expected):

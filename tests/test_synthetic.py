@@ -181,6 +181,17 @@ def test_view_selection_score_matches_a_direct_implementation():
     np.testing.assert_allclose(fast, slow, rtol=1e-10)
 
 
+def test_select_views_breaks_ties_by_camera_distance():
+    """Views sharing no sparse point with the reference (score 0) come nearest first."""
+    centers = np.array([[0, 0, 0], [9, 0, 0], [1, 0, 0], [5, 0, 0], [2, 0, 0]], float)
+    scores = np.zeros((5, 5))
+    scores[0, 3] = scores[3, 0] = 2.0
+    pairs = cam.select_views(scores, 3, centers)
+    assert pairs[0] == (0, [3, 2, 4], [2.0, 0.0, 0.0])  # the scored view, then the nearest
+    assert pairs[1][1] == [3, 4, 2]
+    assert cam.select_views(scores, 3)[0][1] == [3, 1, 2]  # no centres: the lower id
+
+
 def test_pairs_rank_neighbouring_cameras_first(scene):
     centers = cam.camera_centers(scene.extrinsics)
     for ref, srcs, scores in scene.pairs():

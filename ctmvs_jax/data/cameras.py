@@ -223,16 +223,22 @@ def view_selection_scores(points: np.ndarray, visibility: np.ndarray, centers: n
     return scores
 
 
-def select_views(scores: np.ndarray, num_src: int = 10) -> list[tuple[int, list[int], list[float]]]:
+def select_views(scores: np.ndarray, num_src: int = 10,
+                 centers: np.ndarray | None = None) -> list[tuple[int, list[int], list[float]]]:
     """Per reference view, the ``num_src`` best source views by score (MVSNet keeps 10).
 
     Returns ``pair.txt`` entries ``[(ref, [src...], [score...]), ...]``; a view never selects
-    itself, and ties are broken by the lower view id.
+    itself. Ties (above all views that share no sparse point with the reference, score 0) are
+    broken by the distance between the camera ``centers [V, 3]`` when given, nearest first
+    (MVSNet's ``colmap2mvsnet`` leaves their order to the sort), then by the lower view id.
     """
     num_views = len(scores)
     k = min(num_src, num_views - 1)
+    ids = np.arange(num_views)
     pairs = []
     for i in range(num_views):
-        order = [j for j in np.lexsort((np.arange(num_views), -scores[i])) if j != i][:k]
+        distance = (np.zeros(num_views) if centers is None
+                    else np.linalg.norm(np.asarray(centers) - np.asarray(centers)[i], axis=-1))
+        order = [j for j in np.lexsort((ids, distance, -scores[i])) if j != i][:k]
         pairs.append((i, [int(j) for j in order], [float(scores[i, j]) for j in order]))
     return pairs

@@ -520,8 +520,9 @@ def convert(sparse_dir: PathLike, images_dir: PathLike, out: PathLike, *, num_de
                        "(geo-referenced coordinates?); move the origin near the scene first, e.g. "
                        "'colmap model_transformer'", np.abs(extrinsics[:, :3, 3]).max(), lo.min(),
                        error.max())
-    scores = view_selection(model.points.xyz, view, point, cam.camera_centers(extrinsics))
-    pairs = cam.select_views(scores, max_sources)
+    centers = cam.camera_centers(extrinsics)
+    scores = view_selection(model.points.xyz, view, point, centers)
+    pairs = cam.select_views(scores, max_sources, centers)
 
     tmp = temporary_sibling(out)
     try:
