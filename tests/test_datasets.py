@@ -587,6 +587,35 @@ def test_blendedmvs_skips_short_views_and_needs_four_field_cams(data, tmp_path):
         ds[0]
 
 
+def test_blendedmvs_reads_png_images_and_header_validation_finds_other_sizes(data, tmp_path):
+    """Other tools write the blended images as .png; a scene of another image size is named by
+    the header-only check (``validate(decode=False)``, the training set-up's) before loading."""
+    root = tmp_path / "bld"
+    shutil.copytree(data["blendedmvs"], root)
+    for jpg in root.glob("*/blended_images/*.jpg"):
+        io.write_image(jpg.with_suffix(".png"), io.read_image(jpg))
+        jpg.unlink()
+    ds = BlendedMVSDataset(bld_config(data, root=str(root)), "train")
+    assert ds.validate(decode=False) == V and ds[0]["images"].shape == (4, 3, H, W)
+    meta = ds.metas[0]
+    png = root / meta.scan / "blended_images" / f"{meta.view_ids[2]:08d}.png"
+    io.write_image(png, io.read_image(png)[: H // 2])
+    with pytest.raises(MVSFormatError, match=f"{png}: expected a {H}x{W} image"):
+        ds.validate(decode=False)
+
+
+def test_dtu_train_validation_names_a_missing_lighting_condition(data, tmp_path):
+    root = tmp_path / "dtu"
+    shutil.copytree(data["dtu_train"], root)
+    for png in root.glob("Rectified/*/rect_*_6_r5000.png"):  # a writer with 6 lights
+        png.unlink()
+    cfg = dtu_config(data, root=str(root))
+    with pytest.raises(FileNotFoundError, match=r"_6_r5000.png \(samples use all 7 lighting "
+                                                r"conditions; for one, set data.train_light_idx"):
+        DTUTrainDataset(cfg, "train").validate(decode=False)
+    assert DTUTrainDataset(dataclasses.replace(cfg, train_light_idx=3), "train").validate(False) == V
+
+
 def test_blendedmvs_non_finite_depth_is_no_depth(data, tmp_path):
     root = tmp_path / "bld"
     shutil.copytree(data["blendedmvs"], root)

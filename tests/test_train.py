@@ -407,6 +407,25 @@ def test_cli_reports_a_missing_data_folder(tmp_path, capsys):
     assert "--generate-synthetic" in err
 
 
+def test_setup_checks_every_view_of_both_splits_before_compiling(data_root, tmp_path):
+    """A view the pair list names but another writer left out (here: one image of the validation
+    scan) is one error naming the file in the set-up, not a crash hours into the run."""
+    from ctmvs_jax.data import build_dataset
+
+    root = tmp_path / "dtu"
+    shutil.copytree(data_root, root)
+    config = make_config(root)
+    datasets = {split: build_dataset(config.data, split) for split in ("train", "val")}
+    T.check_inputs(datasets)
+    val_scan = datasets["val"].scans[0]
+    missing = root / "Rectified" / f"{val_scan}_train" / "rect_003_2_r5000.png"
+    missing.unlink()
+    with pytest.raises(FileNotFoundError, match=f"missing image: expected {missing.resolve()}"):
+        T.check_inputs(datasets)
+    with pytest.raises(FileNotFoundError, match="rect_003_2_r5000.png"):
+        T.setup_training(config)  # raised before any compile
+
+
 def test_cli_overrides_and_presets(capsys, data_root):
     cli = _cli()
     assert cli.main(["--preset", "blendedmvs", "--data", str(data_root), "--set", "train.lr=5e-4",

@@ -171,8 +171,8 @@ def main(argv: list[str] | None = None) -> int:
         result = training.train_and_evaluate(
             config, workdir, resume=args.resume, progress=not args.no_progress,
             allow_config_change=args.allow_config_change, setup=setup)
-    except (WeightsMismatchError, training.RunError) as err:
-        return report_error(PROG, err)
+    except (WeightsMismatchError, training.RunError, MVSFormatError, FileNotFoundError) as err:
+        return report_error(PROG, err)  # (an input changed after the set-up's check of them)
     if result["interrupted"] is not None:
         print(f"{PROG}: stopped by {result['interrupted'].name} at iteration "
               f"{result['iteration']}; checkpoint saved in {workdir / 'checkpoints'}; continue "

@@ -137,11 +137,15 @@ class DTUTrainDataset(MVSDataset):
 
     def _check_view(self, scan: str, light: int | None, vid: int) -> None:
         img_path, cam_path, depth_path, mask_path = self._paths(scan, light, vid)
-        check_image_size(img_path, io.check_image(img_path), (self.height, self.width),
-                    "image (DataConfig.height x width)")
+        if not img_path.is_file() and self.config.train_light_idx < 0:
+            raise FileNotFoundError(f"missing image: expected {img_path.resolve()} (samples use "
+                                    f"all {DTU_NUM_LIGHTS} lighting conditions; for one, set "
+                                    f"data.train_light_idx=K)")
+        check_image_size(img_path, self._image_size(img_path), (self.height, self.width),
+                         "image (DataConfig.height x width)")
         self._camera(cam_path)
         self._check_gt_sizes(depth_path, io.pfm_shape(depth_path, channels=1), mask_path,
-                             io.check_image(mask_path, "mask image"))
+                             self._image_size(mask_path, "mask image"))
 
     def _load(self, meta: Meta) -> dict:
         scan, light, view_ids = meta
@@ -425,7 +429,7 @@ class TanksAndTemplesDataset(MVSEvalDataset):
 class BlendedMVSDataset(MVSDataset):
     """BlendedMVS low-res (768x576) as the official ``bld_train`` loader reads it::
 
-        root/{PID}/blended_images/{vid:08}.jpg
+        root/{PID}/blended_images/{vid:08}.jpg   (or .jpeg / .png, any case, where no .jpg exists)
         root/{PID}/cams/{vid:08}_cam.txt      (4-field depth line: min interval num max)
         root/{PID}/cams/pair.txt
         root/{PID}/rendered_depth_maps/{vid:08}.pfm
@@ -468,13 +472,14 @@ class BlendedMVSDataset(MVSDataset):
     def _paths(self, scan: str, vid: int) -> tuple[Path, Path, Path]:
         """(image, cam, depth map) of one view."""
         base = self.root / scan
-        return (base / "blended_images" / f"{vid:08d}.jpg", base / "cams" / f"{vid:08d}_cam.txt",
+        return (view_image([base / "blended_images"], vid), base / "cams" / f"{vid:08d}_cam.txt",
                 base / "rendered_depth_maps" / f"{vid:08d}.pfm")
 
     def _check_view(self, scan: str, light: int | None, vid: int) -> None:
         img_path, cam_path, depth_path = self._paths(scan, vid)
         size = (self.height, self.width)
-        check_image_size(img_path, io.check_image(img_path), size, "image (DataConfig.height x width)")
+        check_image_size(img_path, self._image_size(img_path), size,
+                         "image (DataConfig.height x width)")
         self._sweep(cam_path, self._camera(cam_path))
         check_image_size(depth_path, io.pfm_shape(depth_path, channels=1), size,
                          "depth map (the image's size)")

@@ -21,7 +21,8 @@ from .batch_norm import (average_batch_stats, recalibrate_batch_stats,
 from .checkpoints import (BEST_METRIC, RESUMABLE_FIELDS, Checkpoints, ConfigChangedError,
                           RunError, check_workdir, config_differences)
 from .loop import (STEPS_IN_FLIGHT, BatchSizeError, StepsInFlight, TrainingSetup,
-                   device_arrays, evaluate, example_inputs, maybe_initialize_distributed,
+                   check_inputs, device_arrays, evaluate, example_inputs,
+                   maybe_initialize_distributed,
                    per_device_batch_size, setup_training, train_and_evaluate)
 from .optim import ADAM_EPS, learning_rate_schedule, make_optimizer, unused_parameters
 from .preemption import StopRequest
@@ -35,7 +36,7 @@ __all__ = [
     "replicate", "unreplicate", "learning_rate_schedule", "make_optimizer", "unused_parameters",
     "model_inputs", "compute_gradients", "train_step", "eval_step", "summarize_eval_sums",
     "StepFunctions", "build_step_functions", "loss_weights", "per_device_batch_size",
-    "BatchSizeError", "device_arrays", "example_inputs", "Checkpoints", "RunError",
+    "BatchSizeError", "check_inputs", "device_arrays", "example_inputs", "Checkpoints", "RunError",
     "ConfigChangedError", "check_workdir", "config_differences", "StopRequest", "SummaryWriter",
     "TrainingLog", "depth_images", "sample_images", "maybe_initialize_distributed",
     "TrainingSetup", "setup_training", "evaluate", "train_and_evaluate", "STEPS_IN_FLIGHT",

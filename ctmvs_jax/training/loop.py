@@ -35,7 +35,7 @@ from ctmvs_jax.weights import init_variables, load_variables
 logger = logging.getLogger(__name__)
 
 __all__ = ["STEPS_IN_FLIGHT", "StepsInFlight", "maybe_initialize_distributed", "device_arrays",
-           "example_inputs", "BatchSizeError", "per_device_batch_size", "TrainingSetup",
+           "example_inputs", "check_inputs", "BatchSizeError", "per_device_batch_size", "TrainingSetup",
            "setup_training", "evaluate", "train_and_evaluate"]
 
 
@@ -130,12 +130,29 @@ class TrainingSetup(NamedTuple):
     total_iterations: int
 
 
+def check_inputs(datasets: Mapping[str, Any]) -> None:
+    """Check that every view of every split's samples exists and fits the settings (images by
+    their headers, cams, GT headers: :meth:`~ctmvs_jax.data.loader_base.MVSDataset.validate`
+    with ``decode=False``), so that a missing lighting condition or view, or a scene of another
+    image size, is one error naming the file before anything compiles, not a crash hours into
+    the run. Loaders without files (the synthetic stream) are skipped."""
+    for split, dataset in datasets.items():
+        validate = getattr(dataset, "validate", None)
+        if validate is None:
+            continue
+        started = time.perf_counter()
+        views = validate(decode=False)
+        logger.info("%s: checked the inputs of %d views (%d samples) in %.1f s", split, views,
+                    len(dataset), time.perf_counter() - started)
+
+
 def setup_training(config: Config) -> TrainingSetup:
     """Data pipelines, fresh variables (or ``train.init_from``), frozen parameters, the compiled
     steps and the initial state of ``config``.
 
-    Raises ``FileNotFoundError`` when ``config.data.root`` does not exist and ``ValueError`` when
-    the data does not fit the settings (e.g. fewer views than ``data.num_views``, a batch size
+    Raises ``FileNotFoundError`` when ``config.data.root`` or an input of a sample does not exist,
+    ``MVSFormatError`` for an input that does not fit (:func:`check_inputs`), and ``ValueError``
+    when the data does not fit the settings (e.g. fewer views than ``data.num_views``, a batch size
     that does not divide over the devices).
     """
     from ctmvs_jax.data import Pipeline, build_dataset
@@ -150,9 +167,10 @@ def setup_training(config: Config) -> TrainingSetup:
                    num_workers=config.data.num_workers, prefetch=config.data.prefetch,
                    process_index=jax.process_index(), process_count=jax.process_count())
     train_set = build_dataset(config.data, "train")
+    val_set = build_dataset(config.data, "val")
+    check_inputs({"train": train_set, "val": val_set})
     train_pipe = Pipeline(train_set, shuffle=True, seed=tcfg.seed, drop_last=True, **pipe_kw)
-    val_pipe = Pipeline(build_dataset(config.data, "val"), shuffle=False, drop_last=False,
-                        **pipe_kw)
+    val_pipe = Pipeline(val_set, shuffle=False, drop_last=False, **pipe_kw)
     total_iterations = tcfg.epochs * train_pipe.steps_per_epoch
     if tcfg.max_steps is not None:
         total_iterations = min(total_iterations, tcfg.max_steps)
