@@ -426,6 +426,16 @@ def test_setup_checks_every_view_of_both_splits_before_compiling(data_root, tmp_
         T.setup_training(config)  # raised before any compile
 
 
+def test_cli_keeps_a_list_given_with_set_and_fills_in_the_other(data_root, tmp_path):
+    cli = _cli()
+    own = tmp_path / "val_own.txt"
+    own.write_text("scan1\n")
+    args = cli.build_parser("dtu").parse_args(["--preset", "dtu", "--data", str(data_root),
+                                               "--set", f"data.val_list={own}"])
+    data = cli.build_config(args).data
+    assert data.val_list == str(own) and data.train_list == str(data_root / "train.txt")
+
+
 def test_cli_overrides_and_presets(capsys, data_root):
     cli = _cli()
     assert cli.main(["--preset", "blendedmvs", "--data", str(data_root), "--set", "train.lr=5e-4",

@@ -107,10 +107,13 @@ def build_config(args: argparse.Namespace) -> Config:
         # a DTU-training-layout set there instead of rendering scenes on the fly.
         config = dataclasses.replace(config, data=dataclasses.replace(config.data, dataset="dtu"))
     root = Path(config.data.root)
-    if config.data.dataset == "dtu" and config.data.train_list is None and (root / "train.txt").is_file():
-        # a generated (or custom) DTU-layout set carries its own scan lists
-        config = dataclasses.replace(config, data=dataclasses.replace(
-            config.data, train_list=str(root / "train.txt"), val_list=str(root / "val.txt")))
+    if config.data.dataset == "dtu":
+        # a generated (or custom) DTU-layout set carries its own scan lists; a list given with
+        # --set is kept (each list separately: --set data.val_list=... alone was overwritten)
+        lists = {field: str(root / name) for field, name in
+                 (("train_list", "train.txt"), ("val_list", "val.txt"))
+                 if getattr(config.data, field) is None and (root / name).is_file()}
+        config = dataclasses.replace(config, data=dataclasses.replace(config.data, **lists))
     return config
 
 
