@@ -407,6 +407,35 @@ def test_cli_reports_a_missing_data_folder(tmp_path, capsys):
     assert "--generate-synthetic" in err
 
 
+def test_setup_checks_every_view_of_both_splits_before_compiling(data_root, tmp_path):
+    """A view the pair list names but another writer left out (here: one image of the validation
+    scan) is one error naming the file in the set-up, not a crash hours into the run."""
+    from ctmvs_jax.data import build_dataset
+
+    root = tmp_path / "dtu"
+    shutil.copytree(data_root, root)
+    config = make_config(root)
+    datasets = {split: build_dataset(config.data, split) for split in ("train", "val")}
+    T.check_inputs(datasets)
+    val_scan = datasets["val"].scans[0]
+    missing = root / "Rectified" / f"{val_scan}_train" / "rect_003_2_r5000.png"
+    missing.unlink()
+    with pytest.raises(FileNotFoundError, match=f"missing image: expected {missing.resolve()}"):
+        T.check_inputs(datasets)
+    with pytest.raises(FileNotFoundError, match="rect_003_2_r5000.png"):
+        T.setup_training(config)  # raised before any compile
+
+
+def test_cli_keeps_a_list_given_with_set_and_fills_in_the_other(data_root, tmp_path):
+    cli = _cli()
+    own = tmp_path / "val_own.txt"
+    own.write_text("scan1\n")
+    args = cli.build_parser("dtu").parse_args(["--preset", "dtu", "--data", str(data_root),
+                                               "--set", f"data.val_list={own}"])
+    data = cli.build_config(args).data
+    assert data.val_list == str(own) and data.train_list == str(data_root / "train.txt")
+
+
 def test_cli_overrides_and_presets(capsys, data_root):
     cli = _cli()
     assert cli.main(["--preset", "blendedmvs", "--data", str(data_root), "--set", "train.lr=5e-4",
