@@ -22,8 +22,8 @@ from .checkpoints import (BEST_METRIC, RESUMABLE_FIELDS, Checkpoints, ConfigChan
                           RunError, check_workdir, config_differences)
 from .loop import (STEPS_IN_FLIGHT, BatchSizeError, StepsInFlight, TrainingSetup,
                    check_inputs, device_arrays, evaluate, example_inputs,
-                   maybe_initialize_distributed,
-                   per_device_batch_size, setup_training, train_and_evaluate)
+                   maybe_initialize_distributed, per_device_batch_size, setup_training,
+                   train_and_evaluate)
 from .optim import ADAM_EPS, learning_rate_schedule, make_optimizer, unused_parameters
 from .preemption import StopRequest
 from .state import AXIS, TrainState, create_train_state, replicate, unreplicate

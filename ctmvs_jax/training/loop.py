@@ -35,8 +35,8 @@ from ctmvs_jax.weights import init_variables, load_variables
 logger = logging.getLogger(__name__)
 
 __all__ = ["STEPS_IN_FLIGHT", "StepsInFlight", "maybe_initialize_distributed", "device_arrays",
-           "example_inputs", "check_inputs", "BatchSizeError", "per_device_batch_size", "TrainingSetup",
-           "setup_training", "evaluate", "train_and_evaluate"]
+           "example_inputs", "check_inputs", "BatchSizeError", "per_device_batch_size",
+           "TrainingSetup", "setup_training", "evaluate", "train_and_evaluate"]
 
 
 STEPS_IN_FLIGHT = 2
