@@ -24,7 +24,6 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
-from PIL import Image
 
 from ..config import DataConfig
 from . import io
@@ -135,17 +134,17 @@ class DTUTrainDataset(MVSDataset):
                 self.root / "Cameras" / "train" / f"{vid:08d}_cam.txt",
                 raw / f"depth_map_{vid:04d}.pfm", raw / f"depth_visual_{vid:04d}.png")
 
-    def _check_view(self, scan: str, light: int | None, vid: int) -> None:
+    def _check_view(self, scan: str, light: int | None, vid: int, image_size) -> None:
         img_path, cam_path, depth_path, mask_path = self._paths(scan, light, vid)
         if not img_path.is_file() and self.config.train_light_idx < 0:
             raise FileNotFoundError(f"missing image: expected {img_path.resolve()} (samples use "
                                     f"all {DTU_NUM_LIGHTS} lighting conditions; for one, set "
                                     f"data.train_light_idx=K)")
-        check_image_size(img_path, self._image_size(img_path), (self.height, self.width),
+        check_image_size(img_path, image_size(img_path), (self.height, self.width),
                          "image (DataConfig.height x width)")
         self._camera(cam_path)
         self._check_gt_sizes(depth_path, io.pfm_shape(depth_path, channels=1), mask_path,
-                             self._image_size(mask_path, "mask image"))
+                             image_size(mask_path, "mask image"))
 
     def _load(self, meta: Meta) -> dict:
         scan, light, view_ids = meta
@@ -293,9 +292,9 @@ class MVSEvalDataset(MVSDataset):
         """What else a depth line that gives no sweep may mean (appended to the error)."""
         return ""
 
-    def _check_view(self, scan: str, light: int | None, vid: int) -> None:
+    def _check_view(self, scan: str, light: int | None, vid: int, image_size) -> None:
         path = self._image_path(scan, vid)
-        self._scaled_size(path, io.check_image(path))
+        self._scaled_size(path, image_size(path))
         self._reference_sweep(scan, vid)
 
     def _scaled_size(self, path: Path, size: tuple[int, ...]) -> tuple[int, int]:
@@ -311,10 +310,8 @@ class MVSEvalDataset(MVSDataset):
             return ref_size
         if scan not in self._scan_size:
             first = next(m for m in self.metas if m.scan == scan)
-            path = io.require_file(self._image_path(scan, first.view_ids[0]), "image")
-            with Image.open(path) as im:
-                w, h = im.size
-            self._scan_size[scan] = self._scaled_size(path, (h, w))
+            path = self._image_path(scan, first.view_ids[0])
+            self._scan_size[scan] = self._scaled_size(path, io.image_header_size(path))
         return self._scan_size[scan]
 
     def _load(self, meta: Meta) -> dict:
@@ -475,10 +472,10 @@ class BlendedMVSDataset(MVSDataset):
         return (view_image([base / "blended_images"], vid), base / "cams" / f"{vid:08d}_cam.txt",
                 base / "rendered_depth_maps" / f"{vid:08d}.pfm")
 
-    def _check_view(self, scan: str, light: int | None, vid: int) -> None:
+    def _check_view(self, scan: str, light: int | None, vid: int, image_size) -> None:
         img_path, cam_path, depth_path = self._paths(scan, vid)
         size = (self.height, self.width)
-        check_image_size(img_path, self._image_size(img_path), size,
+        check_image_size(img_path, image_size(img_path), size,
                          "image (DataConfig.height x width)")
         self._sweep(cam_path, self._camera(cam_path))
         check_image_size(depth_path, io.pfm_shape(depth_path, channels=1), size,

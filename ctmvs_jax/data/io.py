@@ -65,7 +65,7 @@ MASK_THRESHOLD = 10
 __all__ = [
     "MVSFormatError", "Camera", "read_pfm", "write_pfm", "read_cam", "write_cam", "read_pair",
     "write_pair", "read_image", "write_image", "read_mask", "write_mask", "read_list",
-    "write_list", "packaged_list", "require_file", "check_image", "pfm_shape", "MASK_THRESHOLD",
+    "write_list", "packaged_list", "require_file", "check_image", "image_header_size", "pfm_shape", "MASK_THRESHOLD",
     "ROTATION_TOLERANCE",
 ]
 
@@ -396,6 +396,19 @@ def check_image(path: PathLike, what: str = "image") -> tuple[int, int]:
     except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as err:
         raise MVSFormatError(path, None, f"expected a PNG/JPEG {what} that decodes without error "
                                          f"({err})") from None
+    return height, width
+
+
+def image_header_size(path: PathLike, what: str = "image") -> tuple[int, int]:
+    """``(height, width)`` of a PNG / JPEG image from its header only (no decoding: fast enough
+    for every view of a training set); the lighter twin of :func:`check_image`. Raises
+    FileNotFoundError / MVSFormatError naming the file."""
+    path = require_file(path, what)
+    try:
+        with Image.open(path) as im:
+            width, height = im.size
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as err:
+        raise MVSFormatError(path, None, f"expected a PNG/JPEG {what} ({err})") from None
     return height, width
 
 

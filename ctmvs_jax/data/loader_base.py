@@ -10,13 +10,12 @@ from __future__ import annotations
 import logging
 from collections import Counter
 from pathlib import Path
-from typing import Literal, NamedTuple, Sequence
+from typing import Callable, Literal, NamedTuple, Sequence
 
 import numpy as np
 
 from ..config import ConfigError, DataConfig
 from . import io
-from .errors import require_file
 from .io import Camera, MVSFormatError
 
 # The loaders' logger (one name for all of them, as before the split into modules).
@@ -25,7 +24,7 @@ logger = logging.getLogger("ctmvs_jax.data.datasets")
 FewViews = Literal["pad", "skip", "shrink"]
 
 __all__ = ["FewViews", "IMAGE_SUFFIXES", "positive_field", "check_image_size", "view_image",
-           "image_header_size", "intrinsic_quarter", "Meta", "MVSDataset"]
+           "intrinsic_quarter", "Meta", "MVSDataset"]
 
 #: Suffixes of a view's image ``{vid:08}<suffix>``: the official ``.jpg`` first, then what other
 #: tools write (the evaluation layouts; first match wins).
@@ -62,20 +61,6 @@ def view_image(folders: Sequence[Path], vid: int) -> Path:
     raise FileNotFoundError(f"missing image: expected {(folders[-1] / (name + '.jpg')).resolve()} "
                             f"(also looked for {', '.join(IMAGE_SUFFIXES[1:])}"
                             + (f" and in {folders[0].resolve()}" if len(folders) > 1 else "") + ")")
-
-
-def image_header_size(path: Path, what: str = "image") -> tuple[int, int]:
-    """``(height, width)`` of a PNG / JPEG image from its header only (no decoding: fast enough
-    for every view of a training set). Raises FileNotFoundError / MVSFormatError naming the file."""
-    from PIL import Image
-
-    path = require_file(path, what)
-    try:
-        with Image.open(path) as im:
-            width, height = im.size
-    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as err:
-        raise MVSFormatError(path, None, f"expected a PNG/JPEG {what} ({err})") from None
-    return height, width
 
 
 class Meta(NamedTuple):
@@ -123,7 +108,6 @@ class MVSDataset:
         self._short: Counter = Counter()
         self._empty: Counter = Counter()
         self._cams: dict[Path, Camera] = {}
-        self._decode = True  # validate(): decode images (strict) or read their headers only
 
     # -- building the sample list ------------------------------------------------------------
     def _add_views(self, scan: str, pairs: list[io.Pair], lights: Sequence[int | None] = (None,)) -> None:
@@ -203,23 +187,19 @@ class MVSDataset:
         """Check every input of every sample before anything is compiled; returns the view count.
 
         Per view, once: the image (decoded strictly, :func:`io.check_image`, or with
-        ``decode=False`` its existence and header size only: the training set-up's check of
-        thousands of views), the cam and its sweep, the GT the loader reads (depth-map headers vs
-        file size, masks). Raises MVSFormatError / FileNotFoundError naming the file
+        ``decode=False`` its existence and header size only, :func:`io.image_header_size`: the
+        training set-up's check of thousands of views), the cam and its sweep, the GT the loader
+        reads (depth-map headers vs file size, masks). Raises MVSFormatError / FileNotFoundError naming the file
         (``pair.txt``: the constructor's).
         """
         views = {(m.scan, m.light, vid) for m in self.metas for vid in m.view_ids}
-        self._decode = decode
-        try:
-            for view in sorted(views, key=str):
-                self._check_view(*view)
-        finally:
-            self._decode = True
+        image_size = io.check_image if decode else io.image_header_size
+        for view in sorted(views, key=str):
+            self._check_view(*view, image_size)
         return len(views)
 
-    def _image_size(self, path: Path, what: str = "image") -> tuple[int, int]:
-        """The image's ``(height, width)`` as :meth:`validate` checks it (decoded or header)."""
-        return io.check_image(path, what) if self._decode else image_header_size(path, what)
-
-    def _check_view(self, scan: str, light: int | None, vid: int) -> None:  # pragma: no cover
+    def _check_view(self, scan: str, light: int | None, vid: int,
+                    image_size: Callable[..., tuple[int, int]]) -> None:  # pragma: no cover
+        """Check one view's files; ``image_size(path, what)`` gives an image's ``(H, W)`` (decoded
+        strictly or read from its header, as :meth:`validate` was asked)."""
         raise NotImplementedError
