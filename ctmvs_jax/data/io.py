@@ -356,13 +356,13 @@ def _encoded(path: Path, what: str) -> np.ndarray:
     """The bytes of an image file (``uint8 [N]``), checked to be complete
     (:func:`ctmvs_jax.data.file_bytes.truncated_image`: a JPEG must hold its EOI marker, a PNG its
     IEND chunk); a truncated file would otherwise decode partly grey with only a warning."""
-    data = np.fromfile(path, dtype=np.uint8)
-    kind = file_bytes.truncated_image(data.tobytes())
+    raw = path.read_bytes()
+    kind = file_bytes.truncated_image(raw)
     if kind:
         end = {"JPEG": "the EOI marker FF D9", "PNG": "the IEND chunk"}[kind]
         raise MVSFormatError(path, None, f"expected a complete {kind} {what} holding {end}; the "
-                                         f"file ({len(data)} bytes) is truncated")
-    return data
+                                         f"file ({len(raw)} bytes) is truncated")
+    return np.frombuffer(raw, np.uint8)
 
 
 def read_image(path: PathLike) -> np.ndarray:
