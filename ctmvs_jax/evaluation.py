@@ -352,11 +352,11 @@ def _camera_centres(scan_dir: Path) -> np.ndarray | None:
     views = so.written_views(scan_dir)
     if not views:
         return None
-    centres = []
-    for view in views:
-        cam = mvs_io.read_cam(scan_dir / "cams" / f"{view:08d}_cam.txt", require_sweep=False)
-        centres.append(np.linalg.inv(np.asarray(cam.extrinsic, np.float64))[:3, 3])
-    return np.stack(centres)
+    from ctmvs_jax.data.cameras import camera_centers
+
+    return camera_centers(np.stack([
+        mvs_io.read_cam(scan_dir / "cams" / f"{view:08d}_cam.txt", require_sweep=False).extrinsic
+        for view in views]))
 
 
 def _tnt_toolbox_metrics(scan: str, ply_path: Path, gt_dir: Path, tau: float) -> dict:
