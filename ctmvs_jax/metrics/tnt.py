@@ -13,7 +13,7 @@ import numpy as np
 
 from .neighbors import finite_cloud, nearest_distances
 
-__all__ = ["FScore", "voxel_downsample", "fscore_from_distances", "tnt_fscore"]
+__all__ = ["FScore", "apply_transform", "voxel_downsample", "fscore_from_distances", "tnt_fscore"]
 
 
 class FScore(NamedTuple):
@@ -22,6 +22,12 @@ class FScore(NamedTuple):
     precision: float
     recall: float
     fscore: float
+
+
+def apply_transform(transform, points) -> np.ndarray:
+    """``points [N, 3]`` mapped by the 4x4 ``transform`` (``x -> A x + t``)."""
+    transform = np.asarray(transform, np.float64)
+    return np.asarray(points, np.float64).reshape(-1, 3) @ transform[:3, :3].T + transform[:3, 3]
 
 
 def voxel_downsample(points, voxel_size: float) -> np.ndarray:
@@ -71,7 +77,7 @@ def tnt_fscore(points, gt_points, tau: float, transform=None, crop_bbox=None,
         transform = np.asarray(transform, np.float64)
         if transform.shape != (4, 4):
             raise ValueError(f"tnt_fscore: transform must be 4x4, got {transform.shape}")
-        src = src @ transform[:3, :3].T + transform[:3, 3]
+        src = apply_transform(transform, src)
     if crop_bbox is not None:
         box = np.asarray(crop_bbox, np.float64).reshape(2, 3)
         src = src[np.all((src >= box[0]) & (src <= box[1]), axis=1)]

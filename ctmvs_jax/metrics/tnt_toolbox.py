@@ -44,7 +44,7 @@ import numpy as np
 from ctmvs_jax.ply import read_ply
 
 from .neighbors import build_kdtree, finite_cloud, nearest_distances, spatial_order
-from .tnt import fscore_from_distances, voxel_downsample
+from .tnt import apply_transform, fscore_from_distances, voxel_downsample
 
 __all__ = [
     "TNT_TRAINING_TAU", "MAX_POINT_NUMBER", "TNTFormatError", "CropVolume", "read_crop_volume",
@@ -202,12 +202,6 @@ def camera_centres(poses) -> np.ndarray:
     """The translations of camera-to-world ``poses [N, 4, 4]`` -> ``[N, 3]`` centres (the
     toolbox's ``convert_trajectory_to_pointcloud``)."""
     return np.asarray(poses, np.float64).reshape(-1, 4, 4)[:, :3, 3].copy()
-
-
-def apply_transform(transform, points) -> np.ndarray:
-    """``points [N, 3]`` mapped by the 4x4 ``transform`` (``x -> A x + t``)."""
-    transform = np.asarray(transform, np.float64)
-    return np.asarray(points, np.float64).reshape(-1, 3) @ transform[:3, :3].T + transform[:3, 3]
 
 
 def _umeyama(src: np.ndarray, dst: np.ndarray, with_scaling: bool = True) -> np.ndarray:
