@@ -250,7 +250,7 @@ def fuse_scene(scan_dir: str | os.PathLike, pair_path: str | os.PathLike, fusion
     pairs = [(ref, list(srcs)) for ref, srcs, _ in mvs_io.read_pair(pair_path) if len(srcs)]
     if not pairs:
         raise ValueError(f"{Path(pair_path).resolve()}: no view has a source view")
-    outputs = so.load_scene_outputs(scan_dir, compact=True)
+    outputs = so.load_scene_outputs(scan_dir)
     pairs = compact_pairs(pairs, outputs.views)
     if not pairs:
         raise ValueError(f"fuse_scene({scan_dir.resolve()}): no reference view with outputs has "

@@ -185,9 +185,9 @@ def written_views(scan_dir: str | os.PathLike) -> list[int]:
 
 
 class SceneOutputs(NamedTuple):
-    """What was written for one scan, read back. Row ``v`` holds view ``v`` (``V`` = highest view
-    id + 1; views without outputs have zero depth and identity cameras), or, read ``compact``,
-    row ``i`` holds view ``views[i]`` (``V = len(views)``).
+    """What was written for one scan, read back: row ``i`` holds view ``views[i]`` (one row per
+    written view, in id order, so memory follows the number of views, not the highest id: ids
+    such as frame numbers 120, 240, ... or 100000 are valid).
 
     Fields: ``views`` (ids with outputs), ``depths`` / ``confidences`` ``[V, H, W]``, ``images``
     ``[V, H, W, 3]`` float in [0, 1], ``intrinsics [V, 3, 3]``, ``extrinsics [V, 4, 4]``.
@@ -201,30 +201,21 @@ class SceneOutputs(NamedTuple):
     extrinsics: np.ndarray
 
 
-def load_scene_outputs(scan_dir: str | os.PathLike, num_views: int | None = None, *,
-                       compact: bool = False) -> SceneOutputs:
-    """Read ``depth_est``, ``confidence``, ``cams`` and ``images`` of ``scan_dir``.
-
-    Args:
-      num_views: at least this many rows (not ``compact``).
-      compact: one row per written view, in id order: memory follows the number of views, not
-        the highest id (ids such as frame numbers 120, 240, ... or 100000 are valid).
-    """
+def load_scene_outputs(scan_dir: str | os.PathLike) -> SceneOutputs:
+    """Read ``depth_est``, ``confidence``, ``cams`` and ``images`` of ``scan_dir``."""
     scan_dir = Path(scan_dir)
     views = written_views(scan_dir)
     if not views:
         raise FileNotFoundError(f"no depth maps to fuse: expected {scan_dir.resolve()}/depth_est/"
                                 f"<view:08>.pfm (run inference first)")
-    first = mvs_io.read_pfm(scan_dir / "depth_est" / f"{views[0]:08d}.pfm")[0]
-    height, width = first.shape
-    count = len(views) if compact else max(max(views) + 1, num_views or 0)
-    rows = range(count) if compact else views
+    height, width = mvs_io.pfm_shape(scan_dir / "depth_est" / f"{views[0]:08d}.pfm")[:2]
+    count = len(views)
     depths = np.zeros((count, height, width), np.float32)
     confidences = np.zeros_like(depths)
     images = np.full((count, height, width, 3), 0.5, np.float32)
     intrinsics = np.tile(np.eye(3, dtype=np.float32), (count, 1, 1))
     extrinsics = np.tile(np.eye(4, dtype=np.float32), (count, 1, 1))
-    for row, v in zip(rows, views):
+    for row, v in enumerate(views):
         name = f"{v:08d}"
         depth = mvs_io.read_pfm(scan_dir / "depth_est" / f"{name}.pfm")[0]
         if depth.shape != (height, width):
