@@ -9,7 +9,10 @@ demo's, 1), evaluated as ``eval.py --demo`` does (the synthetic preset, normal f
     python benchmarks/eval_heldout.py --checkpoint ctmvs_jax/assets/ctmvsnet_synthetic.npz \\
         --seeds 11,12,13,14,15,16 --views 3,5 --size 128x160 --out /tmp/heldout
 
-(``docs/training.md``'s "Evaluated with 5 views per depth map" table.) ``--set
+(``docs/training.md``'s "Evaluated with 5 views per depth map" table.) ``--renderer mesh``
+makes the scenes with the second, independent renderer instead
+(``ctmvs_jax.data.mesh_scenes.make_mesh_scene``; ``docs/training.md``'s "Scenes of another
+renderer"), in folders named ``mesh_seed{S}_{size}``. ``--set
 section.field=value`` overrides the demo config for both clouds, e.g. ``--set
 fusion.thres_view=4``: the GT-depth cloud goes through the same fusion, so the ratio compares
 like with like (``docs/training.md``'s fusion thresholds table). A ``model.*`` override changes
@@ -36,6 +39,9 @@ def main(argv=None) -> int:
     parser.add_argument("--size", default="128x160", metavar="HxW")
     parser.add_argument("--eval-size", default=None, metavar="HxW",
                         help="resize bound for the network's input (default: --size)")
+    parser.add_argument("--renderer", choices=("analytic", "mesh"), default="analytic",
+                        help="scenes of the training stream's renderer (the demo's) or of the "
+                             "independent mesh rasteriser (ctmvs_jax.data.mesh_scenes)")
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="SECTION.FIELD=VALUE",
@@ -48,6 +54,7 @@ def main(argv=None) -> int:
     from ctmvs_jax import demo, weights
     from ctmvs_jax.cli.common import parse_height_width
     from ctmvs_jax.config import get_preset
+    from ctmvs_jax.data.mesh_scenes import make_mesh_scene
     from ctmvs_jax.evaluation import run_evaluation
     from ctmvs_jax.overrides import apply_overrides
     from ctmvs_jax.predictor import Predictor
@@ -60,9 +67,11 @@ def main(argv=None) -> int:
     model = apply_overrides(get_preset("synthetic"), args.overrides).model
     predictor = Predictor(weights.read_weights(args.checkpoint, model).variables, model)
     for seed in (int(s) for s in args.seeds.split(",")):
-        scene_dir = args.out / f"seed{seed}_{args.size}"
+        scene_dir = args.out / f"{'mesh_' if args.renderer == 'mesh' else ''}seed{seed}_{args.size}"
         root, scan = scene_dir / "data", f"scan{seed}"
-        if not (root / scan).is_dir():
+        if not (root / scan).is_dir() and args.renderer == "mesh":
+            demo.write_eval_scene(root, make_mesh_scene(seed, height=height, width=width))
+        elif not (root / scan).is_dir():
             demo.make_demo_scene(root, seed=seed, height=height, width=width)
         fusion = demo.demo_config(root, height, width, args.overrides).fusion
         suffix = "".join(f"_{o}" for o in args.overrides)  # one output folder per setting
@@ -77,7 +86,7 @@ def main(argv=None) -> int:
             record = summary["per_scan"][scan]
             overall, gt_overall = record["metrics"]["overall"], gt["metrics"]["overall"]
             print(json.dumps({
-                "seed": seed, "size": args.size, "eval_size": f"{eval_height}x{eval_width}",
+                "seed": seed, "renderer": args.renderer, "size": args.size, "eval_size": f"{eval_height}x{eval_width}",
                 "views": views, "checkpoint": args.checkpoint,
                 "overrides": args.overrides,
                 "within_4mm": record["depth_metrics"]["within_4"],

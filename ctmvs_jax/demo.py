@@ -61,11 +61,19 @@ def make_demo_scene(root: str | os.PathLike, seed: int = DEMO_SEED, height: int 
     """A synthetic scene in the DTU-eval layout under ``root`` (``scan{seed}``, GT cloud in
     ``Points/stl``) plus its GT depth maps ``scan{seed}/depth_gt/{vid:08}.pfm``. Returns ``root``."""
     from ctmvs_jax.data import synthetic
+
+    scene = synthetic.generate_scene(seed, height=height, width=width, num_views=num_views)
+    return write_eval_scene(root, scene)
+
+
+def write_eval_scene(root: str | os.PathLike, scene) -> Path:
+    """Write a rendered :class:`~ctmvs_jax.data.scene.Scene` (of either renderer) as
+    :func:`make_demo_scene` does: the DTU-eval layout plus ``{scan}/depth_gt``. Returns ``root``."""
+    from ctmvs_jax.data.layouts import write_dtu_eval_layout
     from ctmvs_jax.scene_outputs import write_pfm_atomic
 
     root = Path(root)
-    scene = synthetic.generate_scene(seed, height=height, width=width, num_views=num_views)
-    synthetic.write_dtu_eval_layout(root, [scene])
+    write_dtu_eval_layout(root, [scene])
     for view in range(scene.num_views):
         write_pfm_atomic(root / scene.name / "depth_gt" / f"{view:08d}.pfm",
                          np.where(scene.masks[view], scene.depths[view], 0.0))

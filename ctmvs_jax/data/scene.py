@@ -34,7 +34,8 @@ class Scene:
         lifted to 3D, thinned on a ``point_spacing`` voxel grid); point_colors: uint8 ``[P, 3]``.
       pair_scores: float64 ``[V, V]`` MVSNet view-selection scores.
       depth_min / depth_interval / num_depth: the sweep written into the cam files.
-      primitives / lights / atlas: the scene description, to re-render at other resolutions.
+      primitives / lights / atlas: the analytic scene description, to re-render at other
+        resolutions (None for scenes of another renderer, e.g. :mod:`~ctmvs_jax.data.mesh_scenes`).
     """
 
     name: str
@@ -47,9 +48,9 @@ class Scene:
     points: np.ndarray
     point_colors: np.ndarray
     pair_scores: np.ndarray
-    primitives: Primitives
-    lights: Lights
-    atlas: np.ndarray = field(repr=False)
+    primitives: Primitives | None = None
+    lights: Lights | None = None
+    atlas: np.ndarray | None = field(default=None, repr=False)
     depth_min: float = DTU_DEPTH_MIN
     depth_interval: float = DTU_DEPTH_INTERVAL
     num_depth: int = DTU_NUM_DEPTH
@@ -78,6 +79,9 @@ class Scene:
                shade: bool = False, supersample: int = SUPERSAMPLE):
         """Re-render this scene through any camera: ``(depth [H, W], images [L, H, W, 3] | None)``
         (``supersample``: :func:`~ctmvs_jax.data.render.render_view`)."""
+        if self.primitives is None:
+            raise ValueError(f"Scene.render: {self.name} has no analytic primitives to re-render "
+                             "(it comes from another renderer)")
         atlas, lights = (self.atlas, self.lights) if shade else (None, None)
         depth, _, images = render_view(self.primitives, intrinsic, extrinsic, height, width,
                                        atlas, lights, supersample)

@@ -40,7 +40,7 @@ from .textures import texture_atlas
 SLOTS = {ELLIPSOID: 3, BOX: 3, CYLINDER: 4}
 TABLE_RADIUS = 230.0
 
-__all__ = ["Scene", "generate_scene", "generate_scenes", "make_primitives", "make_lights",
+__all__ = ["Scene", "generate_scene", "ground_truth", "generate_scenes", "make_primitives", "make_lights",
            "write_dtu_train_layout", "write_dtu_eval_layout", "write_blendedmvs_layout",
            "write_tanks_layout", "main"]
 
@@ -195,6 +195,24 @@ def _surface_points(depths, masks, intrinsics, extrinsics, colors, spacing, stri
     return pts.astype(np.float32), cols.astype(np.uint8)
 
 
+def ground_truth(depths, masks, intrinsics, extrinsics, colors, seed: int,
+                 point_spacing: float = 1.0, point_stride: int = 2, score_points: int = 20000):
+    """A rendered scene's GT cloud and view-selection scores, from its GT depth maps.
+
+    ``depths [V, H, W]``, ``masks [V, H, W]`` (the pixels with GT), cameras ``[V, 3, 3]`` /
+    ``[V, 4, 4]``, ``colors [V, H, W, 3]`` uint8. Returns ``(points float32 [P, 3], point
+    colours uint8 [P, 3], pair scores float64 [V, V])``: every ``point_stride``-th GT pixel
+    lifted, one per ``point_spacing`` mm voxel; scores from ``score_points`` of them (sampled
+    with ``seed``) and their visibility in the depth maps."""
+    points, point_colors = _surface_points(depths, masks, intrinsics, extrinsics, colors,
+                                           point_spacing, point_stride)
+    rng = np.random.default_rng([seed, 3])
+    sample = points[rng.choice(len(points), size=min(score_points, len(points)), replace=False)]
+    vis = cam.point_visibility(sample, np.where(masks, depths, 0), intrinsics, extrinsics)
+    return points, point_colors, cam.view_selection_scores(sample, vis,
+                                                           cam.camera_centers(extrinsics))
+
+
 def generate_scene(seed: int, height: int = 128, width: int = 160, num_views: int = 49,
                    num_lights: int = DTU_NUM_LIGHTS, name: str | None = None,
                    point_spacing: float = 1.0, point_stride: int = 2,
@@ -223,12 +241,9 @@ def generate_scene(seed: int, height: int = 128, width: int = 160, num_views: in
     depth_max = DTU_DEPTH_MIN + DTU_DEPTH_INTERVAL * DTU_NUM_DEPTH
     masks = (depths >= DTU_DEPTH_MIN) & (depths <= depth_max)
     ref_light = min(3, num_lights - 1)
-    points, colors = _surface_points(depths, masks, intrinsics, extrinsics, images[:, ref_light],
-                                     point_spacing, point_stride)
-    rng = np.random.default_rng([seed, 3])
-    sample = points[rng.choice(len(points), size=min(score_points, len(points)), replace=False)]
-    vis = cam.point_visibility(sample, np.where(masks, depths, 0), intrinsics, extrinsics)
-    scores = cam.view_selection_scores(sample, vis, cam.camera_centers(extrinsics))
+    points, colors, scores = ground_truth(depths, masks, intrinsics, extrinsics,
+                                          images[:, ref_light], seed, point_spacing, point_stride,
+                                          score_points)
     return Scene(name=name or f"scan{seed}", seed=seed, images=images, depths=depths, masks=masks,
                  intrinsics=intrinsics, extrinsics=extrinsics, points=points, point_colors=colors,
                  pair_scores=scores, primitives=prims, lights=lights, atlas=atlas)
