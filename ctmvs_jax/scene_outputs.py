@@ -54,7 +54,7 @@ __all__ = [
 GT_DEPTH_DIRS = ("depth_gt", "rendered_depth_maps")
 MANIFEST_NAME = "manifest.json"
 MANIFEST_VERSION = 1
-_VIEW_NAME = re.compile(r"\d{8}")
+_VIEW_NAME = re.compile(r"[0-9]+")
 
 
 class OutputsError(ValueError):
@@ -177,11 +177,25 @@ def write_view(scan_dir: str | os.PathLike, view: int, sample: Mapping, predicti
 # ----------------------------------------------------------------------------------------------
 
 def written_views(scan_dir: str | os.PathLike) -> list[int]:
-    """The view ids with a depth map ``depth_est/{vid:08}.pfm`` in ``scan_dir``, sorted."""
+    """The view ids with a depth map ``depth_est/{vid:08}.pfm`` in ``scan_dir``, sorted: every
+    all-digit stem, so ids of 9 or more digits (``{vid:08}`` widens for ids >= 1e8) are read too.
+
+    Raises :class:`OutputsError` naming the file for an all-digit stem that is not the name
+    ``{vid:08}`` gives its id (``1.pfm``, ``000000001.pfm``): every reader opens that name, so
+    such a map would be missed or stand for another file."""
     folder = Path(scan_dir) / "depth_est"
     if not folder.is_dir():
         return []
-    return sorted(int(p.stem) for p in folder.glob("*.pfm") if _VIEW_NAME.fullmatch(p.stem))
+    views = []
+    for path in folder.glob("*.pfm"):
+        if not _VIEW_NAME.fullmatch(path.stem):
+            continue
+        view = int(path.stem)
+        if path.stem != f"{view:08d}":
+            raise OutputsError(f"{path.resolve()}: not a view's depth map name (view {view} is "
+                               f"written as {view:08d}.pfm); rename or remove it")
+        views.append(view)
+    return sorted(views)
 
 
 class SceneOutputs(NamedTuple):

@@ -7,6 +7,7 @@ in ``test_eval_cli.py``; weights files are ``test_weights.py``."""
 import dataclasses
 import hashlib
 import json
+import re
 import textwrap
 
 import cv2
@@ -285,3 +286,20 @@ def test_reuse_refuses_incomplete_or_mixed_sets_and_keeps_the_provenance(scene, 
     with pytest.raises(so.OutputsError, match="no manifest.json"):
         so.verify_scan(scan_dir, [0, 1])
     assert scan_views(build_eval_dataset(scene.data, ["scan1"]), "scan1") == list(range(VIEWS))
+
+
+def test_written_views_reads_ids_of_any_width(tmp_path):
+    """``{vid:08}`` widens beyond 8 digits for ids >= 1e8: those names are views too; an
+    all-digit name that is no id's ``{vid:08}`` (``1.pfm``) is refused, naming the file."""
+    depth_est = tmp_path / "depth_est"
+    depth_est.mkdir()
+    for name in ("00000005.pfm", "123456789.pfm", "1234567890.pfm", "00000005.png",
+                 "00000005_final.pfm", "abc.pfm", ".00000007.pfm.x.tmp.pfm"):
+        (depth_est / name).write_bytes(b"")
+    assert so.written_views(tmp_path) == [5, 123456789, 1234567890]
+    assert so.scan_is_used(tmp_path)
+    for name in ("1.pfm", "000000012.pfm"):
+        (depth_est / name).write_bytes(b"")
+        with pytest.raises(so.OutputsError, match=re.escape(f"{depth_est.resolve() / name}: not a")):
+            so.written_views(tmp_path)
+        (depth_est / name).unlink()
