@@ -359,6 +359,10 @@ def _camera_centres(scan_dir: Path) -> np.ndarray | None:
         for view in views]))
 
 
+def _histograms_path(out_dir: Path, scan: str) -> Path:
+    return out_dir / f"{scan}_tnt_histograms.json"
+
+
 def _tnt_toolbox_metrics(scan: str, ply_path: Path, gt_dir: Path, tau: float) -> dict:
     """The official T&T protocol (:func:`ctmvs_jax.metrics.evaluate_tnt_scene`) for one scene,
     our trajectory from the written cams of ``ply_path.parent / scan``; the cumulative
@@ -372,7 +376,7 @@ def _tnt_toolbox_metrics(scan: str, ply_path: Path, gt_dir: Path, tau: float) ->
         logger.warning("%s: T&T trajectory alignment skipped, ICP starts from %s_trans.txt: %s",
                        scan, scan, result["alignment"])
     histograms = result.pop("histograms")
-    hist_path = ply_path.parent / f"{scan}_tnt_histograms.json"
+    hist_path = _histograms_path(ply_path.parent, scan)
     write_json(hist_path, {"scene": scan, "tau": tau, "bins": "np.arange(0, 5 tau, tau / 100)",
                            "cum_source": "fraction of reconstructed points within each edge "
                                          "(precision side)",
@@ -422,6 +426,7 @@ def _prepare_outputs(out_dir: Path, dataset, scan_names: Sequence[str], kind: st
         summary.unlink(missing_ok=True)
         for scan in used:
             (out_dir / ply_name_for(scan, kind)).unlink(missing_ok=True)
+            _histograms_path(out_dir, scan).unlink(missing_ok=True)
     return {}
 
 
@@ -450,7 +455,8 @@ def run_evaluation(config: Config, out_dir: str | os.PathLike, *, variables: Map
     toolbox's per-scene tau for the training scenes; with ``{scene}.json`` and
     ``{scene}_trans.txt`` beside it the official toolbox protocol -- crop, trajectory alignment
     with ``{scene}_COLMAP_SfM.log`` against the written cams, ICP -- and
-    ``{scene}_tnt_histograms.json``; otherwise the F-score alone, unaligned and uncropped),
+    ``{scene}_tnt_histograms.json``; otherwise the F-score alone, unaligned and uncropped, and
+    a histograms file of an earlier run is removed),
     ``depth_metrics.json`` / ``.md`` where GT depth maps exist, and ``eval_summary.json``
     (settings, provenance, timings, points per scan).
 
@@ -530,6 +536,8 @@ def run_evaluation(config: Config, out_dir: str | os.PathLike, *, variables: Map
             if found is not None:
                 record["depth_metrics"] = depth_results[scan] = found
         ply_path = out_dir / ply_name_for(scan, kind)
+        if run_fusion or run_metrics:  # written again below where this run has them, else stale
+            _histograms_path(out_dir, scan).unlink(missing_ok=True)
         if run_fusion:
             start = time.perf_counter()
             result = fuse_scene(out_dir / scan, data_root / scan / "pair.txt", fusion_config,

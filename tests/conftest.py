@@ -146,6 +146,16 @@ def start_on_two_devices(script: str, *args):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
+def tnt_layout_scene(root, name: str = "Family", seed: int = 3, height: int = 64,
+                     width: int = 96, num_views: int = 6) -> Path:
+    """A generated scene written in the T&T test layout (``intermediate/{name}/``: images,
+    cams, cams_1, pair.txt and the GT cloud ``{name}.ply``) under ``root``; returns ``root``."""
+    from ctmvs_jax.data import layouts, synthetic
+
+    scene = synthetic.generate_scene(seed, height=height, width=width, num_views=num_views)
+    return layouts.write_tanks_layout(root, [scene], names=[name])
+
+
 def tiny_train_batch(height, width, views, depth_range=(400.0, 900.0), num_depth=32, seed=0):
     """A one-sample train batch (random images, a sideways camera rig, random GT depths inside
     the range, full masks): the fields the train step reads with the CE loss."""

@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT, load_script, small_model_config
+from conftest import REPO_ROOT, load_script, small_model_config, tnt_layout_scene
 from ctmvs_jax import demo, weights
 from ctmvs_jax.data.cameras import project
 from ctmvs_jax.data import io as mvs_io
@@ -286,10 +286,8 @@ def test_a_truncated_image_is_refused_before_anything_runs(data_root, tmp_path, 
 def test_tnt_preset_end_to_end(tmp_path, run):
     """``--preset tnt`` on a generated T&T-layout scene with its GT cloud: the official cams_1
     sweep, dynamic fusion, and the F-score at ``--tnt-tau`` in metrics.json."""
-    from ctmvs_jax.data import layouts, synthetic
-
-    scene = synthetic.generate_scene(3, height=HEIGHT, width=WIDTH, num_views=VIEWS)
-    root = layouts.write_tanks_layout(tmp_path / "tnt", [scene], names=["Family"])
+    root = tnt_layout_scene(tmp_path / "tnt", "Family", height=HEIGHT, width=WIDTH,
+                            num_views=VIEWS)
     out = tmp_path / "out"
     checkpoint = run[0].parent / "random_small.npz"
     assert cli.main(["--preset", "tnt", "--data", str(root), "--checkpoint", str(checkpoint),

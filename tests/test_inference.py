@@ -1,8 +1,8 @@
 """The Predictor and the scene pipeline without compiling the network (a stand-in forward
 function): the confidence rule, the compile cache and the pmap batching, atomic writes, the
 per-scan manifest, refusing a used folder, ``overwrite`` replacing a scan whole (also when the new
-run crashes), and reusing depth maps only as one complete set. The real network runs end to end
-in ``test_eval_cli.py``; weights files are ``test_weights.py``."""
+run crashes), reusing depth maps only as one complete set, and no stale T&T histograms. The real
+network runs end to end in ``test_eval_cli.py``; weights files are ``test_weights.py``."""
 
 import dataclasses
 import hashlib
@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import run_on_two_devices, small_model_config
+from conftest import run_on_two_devices, small_model_config, tnt_layout_scene
 from ctmvs_jax import demo, scene_outputs as so
 from ctmvs_jax.atomic import atomic_path
 from ctmvs_jax.config import get_preset
@@ -303,3 +303,47 @@ def test_written_views_reads_ids_of_any_width(tmp_path):
         with pytest.raises(so.OutputsError, match=re.escape(f"{depth_est.resolve() / name}: not a")):
             so.written_views(tmp_path)
         (depth_est / name).unlink()
+
+
+@pytest.fixture
+def tnt_run(fake_predictor, tmp_path):
+    """``(evaluate, gt_dir, out)``: a 4-view T&T-layout scene with the toolbox's crop file and
+    trans.txt beside its GT, and ``evaluate(**kwargs)``, :func:`run_evaluation` of it into
+    ``out`` with the stand-in network."""
+    root = tnt_layout_scene(tmp_path / "tnt", "Family", num_views=VIEWS)
+    config = get_preset("tnt")
+    config = dataclasses.replace(config, model=SMALL, data=dataclasses.replace(
+        config.data, root=str(root), num_views=3, max_h=64, max_w=96))
+    gt_dir = root / "intermediate" / "Family"
+    big = 1e4
+    (gt_dir / "Family.json").write_text(json.dumps({
+        "class_name": "SelectionPolygonVolume", "orthogonal_axis": "Z", "axis_min": -big,
+        "axis_max": big, "bounding_polygon": [[-big, -big, 0], [big, -big, 0], [big, big, 0],
+                                              [-big, big, 0]]}))
+    np.savetxt(gt_dir / "Family_trans.txt", np.eye(4))
+    out = tmp_path / "out"
+
+    def evaluate(**kwargs):
+        return run_evaluation(config, out, variables=None, predictor=fake_predictor,
+                              fusion_config=config.fusion, scans=["Family"], tnt_tau=5.0,
+                              previews=False, progress=False, **kwargs)["per_scan"]["Family"]
+
+    return evaluate, gt_dir, out
+
+
+def test_a_tnt_run_without_the_toolbox_protocol_leaves_no_stale_histograms(tnt_run):
+    """The histograms of an earlier run with the toolbox protocol would contradict this run's
+    metrics.json: a run that writes none removes them (``overwrite`` and reuse alike)."""
+    evaluate, gt_dir, out = tnt_run
+    histograms = out / "Family_tnt_histograms.json"
+    first = evaluate()
+    assert first["metrics"]["histograms_file"] == str(histograms) and histograms.is_file()
+    (gt_dir / "Family.json").unlink()  # the crop file gone: the F-score alone
+    second = evaluate(overwrite=True)
+    assert second["metrics"]["protocol"].startswith("F-score only")
+    assert "histograms_file" not in json.loads((out / "metrics.json").read_text())["results"][
+        "Family"]
+    assert not histograms.exists()
+    histograms.write_text("{}")  # reusing the depth maps (fusion, metrics again) as well
+    evaluate(run_inference=False)
+    assert not histograms.exists()
