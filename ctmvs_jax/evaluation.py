@@ -425,8 +425,9 @@ def _prepare_outputs(out_dir: Path, dataset, scan_names: Sequence[str], kind: st
     if overwrite:  # no stale claims while the new run is under way
         summary.unlink(missing_ok=True)
         for scan in used:
-            (out_dir / ply_name_for(scan, kind)).unlink(missing_ok=True)
-            _histograms_path(out_dir, scan).unlink(missing_ok=True)
+            ply_path = out_dir / ply_name_for(scan, kind)
+            for path in (ply_path, ply_path.with_suffix(".log"), _histograms_path(out_dir, scan)):
+                path.unlink(missing_ok=True)
     return {}
 
 
@@ -456,7 +457,8 @@ def run_evaluation(config: Config, out_dir: str | os.PathLike, *, variables: Map
     ``{scene}_trans.txt`` beside it the official toolbox protocol -- crop, trajectory alignment
     with ``{scene}_COLMAP_SfM.log`` against the written cams, ICP -- and
     ``{scene}_tnt_histograms.json``; otherwise the F-score alone, unaligned and uncropped, and
-    a histograms file of an earlier run is removed),
+    a histograms file of an earlier run is removed), for T&T the camera log ``{scene}.log`` of
+    the written cams beside the cloud (:func:`ctmvs_jax.scene_outputs.write_tnt_log`),
     ``depth_metrics.json`` / ``.md`` where GT depth maps exist, and ``eval_summary.json``
     (settings, provenance, timings, points per scan).
 
@@ -547,6 +549,9 @@ def run_evaluation(config: Config, out_dir: str | os.PathLike, *, variables: Map
                                 "points_per_view": result.summary["points_per_view"]}
             logger.info("%s: fused %d points into %s", scan, result.summary["total_points"],
                         ply_path)
+            if kind == "tnt":  # the submission's camera log beside the cloud
+                so.write_tnt_log(out_dir / scan, ply_path.with_suffix(".log"))
+                record["fusion"]["log"] = os.fspath(ply_path.with_suffix(".log"))
         if run_metrics and ply_path.is_file():
             start = time.perf_counter()
             found = _cloud_metrics(kind, scan, ply_path, data_root, gt_root, tnt_tau)

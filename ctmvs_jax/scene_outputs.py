@@ -46,6 +46,7 @@ __all__ = [
     "GT_DEPTH_DIRS", "MANIFEST_NAME", "MANIFEST_VERSION", "OutputsError", "write_pfm_atomic",
     "write_cam_atomic", "write_image_atomic", "gt_depth_path", "read_gt_depth",
     "reference_camera", "write_view", "written_views", "SceneOutputs", "load_scene_outputs",
+    "camera_poses", "write_tnt_log",
     "config_digest", "scan_is_used", "staging_dir", "commit_scan", "write_manifest",
     "read_manifest", "verify_scan",
 ]
@@ -243,6 +244,32 @@ def load_scene_outputs(scan_dir: str | os.PathLike) -> SceneOutputs:
         camera = mvs_io.read_cam(scan_dir / "cams" / f"{name}_cam.txt", require_sweep=False)
         intrinsics[row], extrinsics[row] = camera.intrinsic, camera.extrinsic
     return SceneOutputs(views, depths, confidences, images, intrinsics, extrinsics)
+
+
+def camera_poses(scan_dir: str | os.PathLike) -> tuple[list[int], np.ndarray]:
+    """The written views and their camera-to-world poses ``[V, 4, 4]`` (float64, view-id order):
+    the inverse of each ``cams/{vid:08}_cam.txt`` world-to-camera extrinsic."""
+    scan_dir = Path(scan_dir)
+    views = written_views(scan_dir)
+    if not views:
+        raise FileNotFoundError(f"no written views: expected {scan_dir.resolve()}/depth_est/"
+                                f"<view:08>.pfm (run inference first)")
+    extrinsics = np.stack([
+        mvs_io.read_cam(scan_dir / "cams" / f"{v:08d}_cam.txt", require_sweep=False).extrinsic
+        for v in views]).astype(np.float64)
+    return views, np.linalg.inv(extrinsics)
+
+
+def write_tnt_log(scan_dir: str | os.PathLike, path: str | os.PathLike) -> list[int]:
+    """Write the camera poses of ``scan_dir``'s written views (:func:`camera_poses`) as a
+    Tanks-and-Temples ``.log`` (:func:`ctmvs_jax.metrics.write_trajectory`, atomic; camera ``i``
+    is the ``i``-th view in id order), the trajectory a submission carries beside the cloud.
+    Returns the views in file order."""
+    from ctmvs_jax.metrics import write_trajectory
+
+    views, poses = camera_poses(scan_dir)
+    write_trajectory(path, poses)
+    return views
 
 
 # ----------------------------------------------------------------------------------------------

@@ -296,7 +296,7 @@ def test_tnt_preset_end_to_end(tmp_path, run):
                      f"data.max_h={HEIGHT}", f"data.max_w={WIDTH}"]) == 0
     summary = json.loads((out / "eval_summary.json").read_text())
     assert summary["data"]["tnt_cams"] == "cams_1" and summary["fusion"]["method"] == "dynamic"
-    assert (out / "Family.ply").is_file()
+    assert (out / "Family.ply").is_file() and (out / "Family.log").is_file()
     metrics = json.loads((out / "metrics.json").read_text())
     text = json.dumps(metrics)
     assert "Family" in text and "fscore" in text.lower()

@@ -1,8 +1,9 @@
 """The Predictor and the scene pipeline without compiling the network (a stand-in forward
 function): the confidence rule, the compile cache and the pmap batching, atomic writes, the
 per-scan manifest, refusing a used folder, ``overwrite`` replacing a scan whole (also when the new
-run crashes), reusing depth maps only as one complete set, and no stale T&T histograms. The real
-network runs end to end in ``test_eval_cli.py``; weights files are ``test_weights.py``."""
+run crashes), reusing depth maps only as one complete set, and a T&T run's outputs (the camera
+log, no stale histograms). The real network runs end to end in ``test_eval_cli.py``; weights
+files are ``test_weights.py``."""
 
 import dataclasses
 import hashlib
@@ -347,3 +348,26 @@ def test_a_tnt_run_without_the_toolbox_protocol_leaves_no_stale_histograms(tnt_r
     histograms.write_text("{}")  # reusing the depth maps (fusion, metrics again) as well
     evaluate(run_inference=False)
     assert not histograms.exists()
+
+
+def test_a_tnt_run_writes_the_camera_log_beside_the_cloud(tnt_run):
+    """``{scene}.log`` beside ``{scene}.ply``: the written cams' camera-to-world poses in the
+    toolbox's format, views in id order (the cameras of the input, T&T keeps extrinsics)."""
+    from ctmvs_jax.metrics import read_trajectory
+
+    evaluate, gt_dir, out = tnt_run
+    record = evaluate()
+    assert record["fusion"]["log"] == str(out / "Family.log")
+    assert (out / "Family.ply").is_file()
+    views = so.written_views(out / "Family")
+    assert views == list(range(VIEWS))
+    poses = read_trajectory(out / "Family.log")
+    extrinsics = [mvs_io.read_cam(out / "Family" / "cams" / f"{v:08d}_cam.txt").extrinsic
+                  for v in views]
+    np.testing.assert_allclose(poses, np.linalg.inv(np.asarray(extrinsics, np.float64)),
+                               atol=1e-9)
+    inputs = [mvs_io.read_cam(gt_dir / "cams_1" / f"{v:08d}_cam.txt", require_sweep=False)
+              for v in views]
+    np.testing.assert_allclose(poses @ [c.extrinsic for c in inputs],
+                               np.tile(np.eye(4), (VIEWS, 1, 1)), atol=1e-5)
+    assert not [p for p in out.rglob("*") if ".tmp" in p.name]

@@ -264,7 +264,10 @@ def test_toolbox_protocol_without_a_usable_trajectory_starts_from_trans():
 # --------------------------------------------------------------------------------------------
 
 
-def write_scene(tmp_path, s, scene, log=True):
+def write_scene(tmp_path, s, scene, log=True, views=None):
+    """The GT folder ``data/{scene}`` (cloud, crop, trans, optionally the COLMAP log) and the
+    output ``out/{scene}.ply`` with ``out/{scene}/cams`` and (empty) depth maps: camera ``i`` at
+    ``s["centres"][i]``, turned 0.3 i about z, as view ``views[i]`` (default ``i``)."""
     from ctmvs_jax.data.io import Camera, write_cam
 
     gt_dir = tmp_path / "data" / scene
@@ -278,14 +281,35 @@ def write_scene(tmp_path, s, scene, log=True):
     out = tmp_path / "out"
     (out / scene / "cams").mkdir(parents=True)
     (out / scene / "depth_est").mkdir(parents=True)
-    for view, centre in enumerate(s["centres"]):
-        rot = rotation([0, 0, 1], 0.3 * view)
-        cam_to_world = similarity(1.0, rot, centre)
+    views = range(len(s["centres"])) if views is None else views
+    for i, (view, centre) in enumerate(zip(views, s["centres"], strict=True)):
+        cam_to_world = similarity(1.0, rotation([0, 0, 1], 0.3 * i), centre)
         write_cam(out / scene / "cams" / f"{view:08d}_cam.txt",
                   Camera(np.linalg.inv(cam_to_world), np.diag([100.0, 100.0, 1.0]), 0.0, 0.0))
         (out / scene / "depth_est" / f"{view:08d}.pfm").write_bytes(b"")
     write_ply(out / f"{scene}.ply", s["points"])
     return tmp_path / "data", out
+
+
+def test_the_camera_log_of_the_written_cams_reads_back_in_view_id_order(tmp_path):
+    """:func:`ctmvs_jax.scene_outputs.write_tnt_log`: per written view, in id order (ids of 8, 9
+    and 10 digits: not the order of the names), the inverse of its cam file's extrinsic."""
+    from ctmvs_jax import scene_outputs as so
+
+    s = synthetic_scene(seed=5, scale=0.2)
+    views = [(v, 99_999_900 + v, 10**8 + v, 3 * 10**9 + v)[v % 4] for v in range(24)]
+    _, out = write_scene(tmp_path, s, "Barn", views=views)
+    assert so.write_tnt_log(out / "Barn", out / "Barn.log") == sorted(views)
+    order = np.argsort(views)
+    expected = [similarity(1.0, rotation([0, 0, 1], 0.3 * i), s["centres"][i]) for i in order]
+    poses = tb.read_trajectory(out / "Barn.log")
+    np.testing.assert_allclose(poses, expected, atol=1e-6)  # the cams hold float32
+    lines = (out / "Barn.log").read_text().splitlines()
+    assert len(lines) == 5 * 24 and lines[0] == "0 0 0" and lines[5 * 23] == "23 23 0"
+    assert sorted(p.name for p in out.iterdir()) == ["Barn", "Barn.log", "Barn.ply"]  # no temp
+    with pytest.raises(FileNotFoundError, match="no written views"):
+        so.write_tnt_log(tmp_path / "empty", tmp_path / "empty.log")
+    assert not (tmp_path / "empty.log").exists()
 
 
 def test_evaluation_runs_the_toolbox_with_the_written_cams(tmp_path):

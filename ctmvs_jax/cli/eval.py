@@ -12,7 +12,8 @@ Usage::
 
 Writes under ``--out``: ``{scan}/depth_est/{vid:08}.pfm``, ``{scan}/confidence/{vid:08}.pfm``,
 ``{scan}/cams/``, ``{scan}/images/`` and PNG previews (the official layout), ``{scan}/mask/`` and
-``{scan}/fusion_summary.json``, the cloud ``mvsnet{NNN}_l3.ply`` (DTU) or ``{scene}.ply``,
+``{scan}/fusion_summary.json``, the cloud ``mvsnet{NNN}_l3.ply`` (DTU) or ``{scene}.ply`` (T&T:
+with the submission's camera log ``{scene}.log``),
 ``metrics.json`` / ``metrics.md`` where GT exists (DTU SampleSet via ``--dtu-eval-root``, or the
 ``Points/stl`` GT clouds of the synthetic scenes under the data root), ``depth_metrics.json`` /
 ``.md`` where GT depth maps exist (``{scan}/depth_gt/{vid:08}.pfm``), and ``eval_summary.json``.
@@ -258,7 +259,8 @@ def report(summary: dict) -> None:
             inf = record["inference"]
             parts.append(f"{inf['num_views']} views in {inf['seconds']['total']:.1f} s")
         if "fusion" in record:
-            parts.append(f"{record['fusion']['total_points']} points -> {record['fusion']['ply']}")
+            parts.append(f"{record['fusion']['total_points']} points -> {record['fusion']['ply']}"
+                         + (f" + {record['fusion']['log']}" if "log" in record["fusion"] else ""))
         if "metrics" in record and "overall" in record["metrics"]:
             m = record["metrics"]
             parts.append(f"acc {m['accuracy']:.3f} comp {m['completeness']:.3f} "

@@ -41,6 +41,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ctmvs_jax.atomic import atomic_write_bytes
 from ctmvs_jax.ply import read_ply
 
 from .neighbors import build_kdtree, finite_cloud, nearest_distances, spatial_order
@@ -189,13 +190,13 @@ def read_trajectory(path) -> np.ndarray:
 
 def write_trajectory(path, poses) -> None:
     """Write camera-to-world ``poses [N, 4, 4]`` as a T&T ``.log`` (header ``i i 0``, as the
-    toolbox's ``convert_to_logfile.py``)."""
+    toolbox's ``convert_to_logfile.py``), atomically."""
     poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
     rows = []
     for i, pose in enumerate(poses):
         rows.append(f"{i} {i} 0")
         rows += [" ".join(f"{v:.12g}" for v in row) for row in pose]
-    Path(path).write_text("\n".join(rows) + "\n")
+    atomic_write_bytes(path, ("\n".join(rows) + "\n").encode())
 
 
 def camera_centres(poses) -> np.ndarray:
