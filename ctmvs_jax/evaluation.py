@@ -405,7 +405,18 @@ def _save_metric_tables(out_dir: Path, config: Config, families: Mapping[str, di
     if depth_results:
         files["depth_metrics"] = metrics.save_results(
             out_dir, depth_results, name="depth_metrics", title="Depth-map errors against GT depth")
+    _remove_metric_tables(out_dir, [name for name in METRIC_TABLES if name not in files])
     return files
+
+
+METRIC_TABLES = ("metrics", "depth_metrics")  # {name}.json / {name}.md under the output folder
+
+
+def _remove_metric_tables(out_dir: Path, names: Sequence[str]) -> None:
+    """An earlier run's tables that this run does not write again would contradict it."""
+    for name in names:
+        for suffix in (".json", ".md"):
+            (out_dir / f"{name}{suffix}").unlink(missing_ok=True)
 
 
 def _prepare_outputs(out_dir: Path, dataset, scan_names: Sequence[str], kind: str, *,
@@ -424,6 +435,7 @@ def _prepare_outputs(out_dir: Path, dataset, scan_names: Sequence[str], kind: st
                               f"them, or choose another --out")
     if overwrite:  # no stale claims while the new run is under way
         summary.unlink(missing_ok=True)
+        _remove_metric_tables(out_dir, METRIC_TABLES)
         for scan in used:
             ply_path = out_dir / ply_name_for(scan, kind)
             for path in (ply_path, ply_path.with_suffix(".log"), _histograms_path(out_dir, scan)):
@@ -457,7 +469,8 @@ def run_evaluation(config: Config, out_dir: str | os.PathLike, *, variables: Map
     ``{scene}_trans.txt`` beside it the official toolbox protocol -- crop, trajectory alignment
     with ``{scene}_COLMAP_SfM.log`` against the written cams, ICP -- and
     ``{scene}_tnt_histograms.json``; otherwise the F-score alone, unaligned and uncropped, and
-    a histograms file of an earlier run is removed), for T&T the camera log ``{scene}.log`` of
+    a histograms file of an earlier run is removed; so are an earlier run's metric tables that
+    this run does not write, e.g. without GT or with ``run_metrics=False``), for T&T the camera log ``{scene}.log`` of
     the written cams beside the cloud (:func:`ctmvs_jax.scene_outputs.write_tnt_log`),
     ``depth_metrics.json`` / ``.md`` where GT depth maps exist, and ``eval_summary.json``
     (settings, provenance, timings, points per scan).

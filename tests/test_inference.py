@@ -310,7 +310,8 @@ def test_written_views_reads_ids_of_any_width(tmp_path):
 def tnt_run(fake_predictor, tmp_path):
     """``(evaluate, gt_dir, out)``: a 4-view T&T-layout scene with the toolbox's crop file and
     trans.txt beside its GT, and ``evaluate(**kwargs)``, :func:`run_evaluation` of it into
-    ``out`` with the stand-in network."""
+    ``out`` with the stand-in network (its scan's record; the whole summary with
+    ``full_summary=True``)."""
     root = tnt_layout_scene(tmp_path / "tnt", "Family", num_views=VIEWS)
     config = get_preset("tnt")
     config = dataclasses.replace(config, model=SMALL, data=dataclasses.replace(
@@ -324,10 +325,11 @@ def tnt_run(fake_predictor, tmp_path):
     np.savetxt(gt_dir / "Family_trans.txt", np.eye(4))
     out = tmp_path / "out"
 
-    def evaluate(**kwargs):
-        return run_evaluation(config, out, variables=None, predictor=fake_predictor,
-                              fusion_config=config.fusion, scans=["Family"], tnt_tau=5.0,
-                              previews=False, progress=False, **kwargs)["per_scan"]["Family"]
+    def evaluate(full_summary: bool = False, **kwargs):
+        summary = run_evaluation(config, out, variables=None, predictor=fake_predictor,
+                                 fusion_config=config.fusion, scans=["Family"], tnt_tau=5.0,
+                                 previews=False, progress=False, **kwargs)
+        return summary if full_summary else summary["per_scan"]["Family"]
 
     return evaluate, gt_dir, out
 
@@ -348,6 +350,21 @@ def test_a_tnt_run_without_the_toolbox_protocol_leaves_no_stale_histograms(tnt_r
     histograms.write_text("{}")  # reusing the depth maps (fusion, metrics again) as well
     evaluate(run_inference=False)
     assert not histograms.exists()
+
+
+def test_a_run_without_cloud_metrics_leaves_no_earlier_metric_tables(tnt_run):
+    """metrics.json / .md of an earlier run describe another cloud: a run that computes none
+    (metrics off, or no GT) removes them instead of leaving them beside its own outputs."""
+    evaluate, gt_dir, out = tnt_run
+    evaluate()
+    assert (out / "metrics.json").is_file() and (out / "metrics.md").is_file()
+    summary = evaluate(full_summary=True, run_metrics=False, overwrite=True)
+    assert summary["metrics_files"] == {}
+    assert not (out / "metrics.json").exists() and not (out / "metrics.md").exists()
+    evaluate(overwrite=True)
+    (gt_dir / "Family.ply").unlink()  # no GT cloud: fusion runs, no cloud metrics
+    evaluate(run_inference=False)
+    assert not (out / "metrics.json").exists()
 
 
 def test_a_tnt_run_writes_the_camera_log_beside_the_cloud(tnt_run):
