@@ -128,6 +128,11 @@ def test_mesh_scenes_are_deterministic_in_range_and_view_consistent():
                                scene.intrinsics, scene.extrinsics)
     assert vis[1].mean() > 0.3
     assert len(scene.pairs(2)) == 3
+    one_camera = mesh_scenes.make_mesh_scene(3, 32, 40, num_views=3, supersample=2,
+                                             shared_camera=True)
+    assert np.ptp(one_camera.intrinsics, axis=0).max() == 0  # photos of one camera
+    assert np.ptp(scene.intrinsics[:, 0, 0]) > 0  # by default each view its own focal length
+    np.testing.assert_array_equal(one_camera.extrinsics, scene.extrinsics)  # the same poses
     with pytest.raises(ValueError, match="another renderer"):
         scene.render(scene.intrinsics[0], scene.extrinsics[0], 32, 40)
 
@@ -140,3 +145,25 @@ def test_mesh_textures_are_not_the_training_atlas():
     assert textures.ndim == 4 and textures.shape[-1] == 3
     assert 0.0 <= textures.min() and textures.max() <= 1.0
     assert len(textures) == len(mesh_scenes.PHOTOS) + 8
+
+
+def test_the_shipped_checkpoint_does_multi_view_stereo_on_the_other_renderer(tmp_path):
+    """The shipped weights never saw this renderer's meshes, shadows, highlights or textures.
+    On seed 11 at 128x160 (5 views per depth map) 71.5 % of the GT pixels come within 4 mm
+    (seeds 11-16: 54-71 %, mean 66.6 %; its own renderer's held-out scenes: 65.3 %); the
+    untrained network gets ~1 %, and a network that had learned its renderer's layout rather
+    than matching (the 320-iteration checkpoint of 2026-12-16: 30 % on the demo scene) would
+    fail the bound."""
+    from ctmvs_jax import demo, weights
+    from ctmvs_jax.config import get_preset
+    from ctmvs_jax.evaluation import run_evaluation
+    from ctmvs_jax.predictor import Predictor
+
+    root = demo.write_eval_scene(tmp_path / "data", mesh_scenes.make_mesh_scene(11, 128, 160))
+    config = demo.demo_config(root, 128, 160)
+    model = get_preset("synthetic").model
+    predictor = Predictor(weights.read_weights(demo.demo_checkpoint(), model).variables, model)
+    summary = run_evaluation(config, tmp_path / "out", variables=None, predictor=predictor,
+                             scans=["scan11"], run_fusion=False, previews=False, progress=False)
+    depth = summary["per_scan"]["scan11"]["depth_metrics"]
+    assert depth["within_4"] > 60.0, depth

@@ -217,8 +217,9 @@ def scene_mesh(seed: int, num_textures: int) -> Mesh:
                 shininess=rng.uniform(10, 120, num))
 
 
-def _rig(rng, num_views: int, height: int, width: int):
-    """Two rows of jittered cameras on the -y side, each aimed near the objects, rolled a little."""
+def _rig(rng, num_views: int, height: int, width: int, shared: np.ndarray | None):
+    """Two rows of jittered cameras on the -y side, each aimed near the objects, rolled a little;
+    focal length and principal point drawn per view, or ``shared`` by all."""
     rows = [num_views - num_views // 2, num_views // 2]
     elevations = (rng.uniform(15, 28), rng.uniform(32, 50))
     step = rng.uniform(8, 14)
@@ -236,11 +237,15 @@ def _rig(rng, num_views: int, height: int, width: int):
             spin = np.eye(4)
             spin[:2, :2] = [[np.cos(roll), -np.sin(roll)], [np.sin(roll), np.cos(roll)]]
             extrinsics.append(spin @ ext)
-            focal = rng.uniform(0.85, 1.2) * 1446.0 / 640.0 * width
-            intrinsics.append([[focal, 0, width / 2 + rng.uniform(-0.03, 0.03) * width],
-                               [0, focal, height / 2 + rng.uniform(-0.03, 0.03) * height],
-                               [0, 0, 1]])
+            own = _intrinsic(rng, height, width)  # drawn either way: the same poses in both modes
+            intrinsics.append(own if shared is None else shared)
     return np.asarray(intrinsics, np.float32), np.asarray(extrinsics, np.float32)
+
+
+def _intrinsic(rng, height: int, width: int) -> np.ndarray:
+    focal = rng.uniform(0.85, 1.2) * 1446.0 / 640.0 * width  # about DTU's field of view
+    return np.array([[focal, 0, width / 2 + rng.uniform(-0.03, 0.03) * width],
+                     [0, focal, height / 2 + rng.uniform(-0.03, 0.03) * height], [0, 0, 1]])
 
 
 def _lighting(rng) -> Lighting:
@@ -259,15 +264,22 @@ def _lighting(rng) -> Lighting:
 
 
 def make_mesh_scene(seed: int, height: int = 128, width: int = 160, num_views: int = 7,
-                    name: str | None = None, supersample: int = SUPERSAMPLE) -> Scene:
+                    name: str | None = None, supersample: int = SUPERSAMPLE,
+                    shared_camera: bool = False) -> Scene:
     """Render one mesh scene (deterministic in ``seed``) as a :class:`Scene` with one lighting
-    condition, ready for the layout writers (``write_dtu_eval_layout`` etc.)."""
+    condition, ready for the layout writers (``write_dtu_eval_layout`` etc.).
+
+    ``shared_camera``: one focal length and principal point for every view, as photos of one
+    camera (structure from motion estimates one); by default each view draws its own (focal
+    0.85-1.2x DTU's, principal point within 3 % of the centre), which the cams carry."""
     if num_views < 2:
         raise ValueError(f"make_mesh_scene: expected num_views >= 2, got {num_views}")
     textures = mesh_textures()
     mesh = scene_mesh(seed, len(textures))
     rng = np.random.default_rng([seed, 102])
-    intrinsics, extrinsics = _rig(rng, num_views, height, width)
+    shared = (_intrinsic(np.random.default_rng([seed, 103]), height, width) if shared_camera
+              else None)
+    intrinsics, extrinsics = _rig(rng, num_views, height, width, shared)
     lighting = _lighting(rng)
     shadows = ShadowMap(mesh, lighting.key_direction)
     depths, images = [], []
