@@ -8,9 +8,9 @@
   a folder that already holds outputs is refused unless ``overwrite``.
 - :func:`fuse_scene`: the written outputs read back, as the official ``filter_depth`` does, fused
   with :func:`ctmvs_jax.fusion.fuse`.
-- :func:`scene_depth_metrics`, :func:`evaluate_dtu_scan`: depth-map errors against GT depth; DTU
-  cloud metrics (:mod:`ctmvs_jax.metrics`); T&T scenes with the toolbox files get the official
-  protocol (:mod:`ctmvs_jax.metrics.tnt_toolbox`), the trajectory from the written cams.
+- :func:`scene_depth_metrics`: depth-map errors against GT depth; the clouds' metrics by data
+  set kind and the metric tables come from :mod:`ctmvs_jax.scan_metrics` (DTU, T&T with the
+  toolbox protocol; ``dtu_scan_number`` and ``evaluate_dtu_scan`` are re-exported here).
 - :func:`run_evaluation`: all of it for every scan of a data set, with ``eval_summary.json``;
   ``run_inference=False`` reuses depth maps after :func:`ctmvs_jax.scene_outputs.verify_scan`
   and reports the provenance their manifests record.
@@ -24,7 +24,6 @@ import dataclasses
 import json
 import logging
 import os
-import re
 import time
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -32,7 +31,9 @@ from typing import Any, Mapping, Sequence
 import jax
 import numpy as np
 
+from ctmvs_jax import scan_metrics
 from ctmvs_jax import scene_outputs as so
+from ctmvs_jax.scan_metrics import dtu_scan_number, evaluate_dtu_scan  # re-exported
 from ctmvs_jax.atomic import write_json
 from ctmvs_jax.config import Config, DataConfig, evaluation_config
 from ctmvs_jax.data import io as mvs_io
@@ -262,12 +263,6 @@ def fuse_scene(scan_dir: str | os.PathLike, pair_path: str | os.PathLike, fusion
     return result
 
 
-def dtu_scan_number(scan: str) -> int | None:
-    """``"scan23"`` -> 23; None for names that are not DTU scans."""
-    match = re.fullmatch(r"scan(\d+)", scan)
-    return int(match.group(1)) if match else None
-
-
 def ply_name_for(scan: str, dataset_kind: str) -> str:
     """The official cloud name: ``mvsnet{NNN}_l3.ply`` for DTU scans, else ``{scan}.ply``."""
     from ctmvs_jax.metrics import dtu_ply_name
@@ -276,147 +271,6 @@ def ply_name_for(scan: str, dataset_kind: str) -> str:
     if dataset_kind in ("dtu", "dtu_eval") and number is not None:
         return dtu_ply_name(number)
     return f"{scan}.ply"
-
-
-def _has_sample_set(root: Path, scan: int) -> bool:
-    return (root / "ObsMask" / f"ObsMask{scan}_10.mat").is_file()
-
-
-def evaluate_dtu_scan(ply_path: str | os.PathLike, scan: int, gt_root: str | os.PathLike,
-                      **kwargs) -> dict:
-    """DTU metrics of one fused cloud.
-
-    With the official SampleSet under ``gt_root`` (``ObsMask/ObsMask{scan}_10.mat``,
-    ``Plane{scan}.mat``, ``Points/stl/stl{scan:03}_total.ply``) the official protocol
-    (ObsMask, plane); with only the GT cloud ``Points/stl/stl{scan:03}_total.ply`` (the synthetic
-    scenes) the bounding-box variant of :func:`ctmvs_jax.metrics.dtu_evaluate`.
-    """
-    from ctmvs_jax import metrics
-    from ctmvs_jax.ply import read_ply
-
-    gt_root = Path(gt_root)
-    points = read_ply(ply_path)[0]
-    gt = metrics.load_dtu_gt_points(gt_root, scan)
-    if _has_sample_set(gt_root, scan):
-        sample = metrics.load_dtu_sample_set(gt_root, scan)
-        result = metrics.dtu_evaluate(points, gt, sample.obs_mask, sample.plane,
-                                      sample.bounding_box, sample.resolution, **kwargs)
-        result["protocol"] = "official (ObsMask, plane)"
-    else:
-        result = metrics.dtu_evaluate(points, gt, **kwargs)
-        result["protocol"] = "bounding box of the GT (no ObsMask)"
-    result["ply"] = os.fspath(ply_path)
-    return result
-
-
-def _cloud_metrics(kind: str, scan: str, ply_path: Path, data_root: Path, gt_root: Path,
-                   tnt_tau: float | None) -> tuple[str, Any, dict] | None:
-    """Metrics of one fused cloud where GT exists: ``(family, key, result)`` or None.
-
-    DTU scans with the official SampleSet are deferred (family ``"dtu_official"``, result
-    ``{"scan": name}``) to :func:`ctmvs_jax.metrics.evaluate_dtu_scans`, which runs them in
-    parallel. T&T: tau is ``tnt_tau`` or the toolbox's per-scene tau; the toolbox protocol runs
-    where ``{scene}.json`` and ``{scene}_trans.txt`` lie beside the GT cloud.
-    """
-    from ctmvs_jax import metrics
-    from ctmvs_jax.ply import read_ply
-
-    number = dtu_scan_number(scan)
-    if kind in ("dtu", "dtu_eval") and number is not None:
-        if _has_sample_set(gt_root, number):
-            return "dtu_official", number, {"scan": scan}
-        if (gt_root / "Points" / "stl" / f"stl{number:03d}_total.ply").is_file():
-            return "dtu", number, evaluate_dtu_scan(ply_path, number, gt_root)
-        return None
-    gt_path = data_root / scan / f"{scan}.ply"
-    if kind == "tnt" and gt_path.is_file():
-        tau = tnt_tau if tnt_tau is not None else metrics.TNT_TRAINING_TAU.get(scan)
-        if tau is None:
-            logger.warning("%s: GT cloud %s found; pass tnt_tau (--tnt-tau) for the F-score",
-                           scan, gt_path)
-            return None
-        tau_from = "tnt_tau" if tnt_tau is not None else "the toolbox's per-scene tau"
-        if metrics.toolbox_files(gt_path.parent, scan) is not None:
-            result = _tnt_toolbox_metrics(scan, ply_path, gt_path.parent, tau)
-            return "tnt", scan, {**result, "tau_from": tau_from}
-        score = metrics.tnt_fscore(read_ply(ply_path)[0], read_ply(gt_path)[0], tau=tau)
-        return "tnt", scan, {**score._asdict(), "tau": tau, "tau_from": tau_from,
-                             "protocol": "F-score only (no crop file / trans.txt: no crop, no "
-                                         "alignment)"}
-    return None
-
-
-def _camera_centres(scan_dir: Path) -> np.ndarray | None:
-    """Centres ``[V, 3]`` of the written cams (``cams/{vid:08}_cam.txt``, world-to-camera) of
-    the views with depth maps, in view-id order; None if there are none."""
-    views = so.written_views(scan_dir)
-    if not views:
-        return None
-    from ctmvs_jax.data.cameras import camera_centers
-
-    return camera_centers(np.stack([
-        mvs_io.read_cam(scan_dir / "cams" / f"{view:08d}_cam.txt", require_sweep=False).extrinsic
-        for view in views]))
-
-
-def _histograms_path(out_dir: Path, scan: str) -> Path:
-    return out_dir / f"{scan}_tnt_histograms.json"
-
-
-def _tnt_toolbox_metrics(scan: str, ply_path: Path, gt_dir: Path, tau: float) -> dict:
-    """The official T&T protocol (:func:`ctmvs_jax.metrics.evaluate_tnt_scene`) for one scene,
-    our trajectory from the written cams of ``ply_path.parent / scan``; the cumulative
-    histograms go to ``{scan}_tnt_histograms.json`` next to the cloud."""
-    from ctmvs_jax import metrics
-    from ctmvs_jax.ply import read_ply
-
-    centres = _camera_centres(ply_path.parent / scan)
-    result = metrics.evaluate_tnt_scene(read_ply(ply_path)[0], gt_dir, scan, tau, centres=centres)
-    if "skipped" in result["alignment"]:
-        logger.warning("%s: T&T trajectory alignment skipped, ICP starts from %s_trans.txt: %s",
-                       scan, scan, result["alignment"])
-    histograms = result.pop("histograms")
-    hist_path = _histograms_path(ply_path.parent, scan)
-    write_json(hist_path, {"scene": scan, "tau": tau, "bins": "np.arange(0, 5 tau, tau / 100)",
-                           "cum_source": "fraction of reconstructed points within each edge "
-                                         "(precision side)",
-                           "cum_target": "fraction of GT points (recall side)", **histograms})
-    result["histograms_file"] = os.fspath(hist_path)
-    logger.info("%s: T&T toolbox protocol (%s): precision %.4f, recall %.4f, F %.4f at tau %g",
-                scan, result["alignment"], result["precision"], result["recall"],
-                result["fscore"], tau)
-    return result
-
-
-def _save_metric_tables(out_dir: Path, config: Config, families: Mapping[str, dict],
-                        depth_results: Mapping[str, dict], tnt_tau: float | None) -> dict:
-    from ctmvs_jax import metrics
-
-    files = {}
-    dtu = families.get("dtu", {})
-    if dtu:
-        files["metrics"] = metrics.save_results(
-            out_dir, dtu, name="metrics", title=f"DTU point-cloud metrics ({config.name})")
-    elif families.get("tnt"):
-        files["metrics"] = metrics.save_results(
-            out_dir, families["tnt"], name="metrics",
-            title="Tanks and Temples F-score (tau: "
-                  f"{'per scene' if tnt_tau is None else tnt_tau})")
-    if depth_results:
-        files["depth_metrics"] = metrics.save_results(
-            out_dir, depth_results, name="depth_metrics", title="Depth-map errors against GT depth")
-    _remove_metric_tables(out_dir, [name for name in METRIC_TABLES if name not in files])
-    return files
-
-
-METRIC_TABLES = ("metrics", "depth_metrics")  # {name}.json / {name}.md under the output folder
-
-
-def _remove_metric_tables(out_dir: Path, names: Sequence[str]) -> None:
-    """An earlier run's tables that this run does not write again would contradict it."""
-    for name in names:
-        for suffix in (".json", ".md"):
-            (out_dir / f"{name}{suffix}").unlink(missing_ok=True)
 
 
 def _prepare_outputs(out_dir: Path, dataset, scan_names: Sequence[str], kind: str, *,
@@ -435,10 +289,11 @@ def _prepare_outputs(out_dir: Path, dataset, scan_names: Sequence[str], kind: st
                               f"them, or choose another --out")
     if overwrite:  # no stale claims while the new run is under way
         summary.unlink(missing_ok=True)
-        _remove_metric_tables(out_dir, METRIC_TABLES)
+        scan_metrics.remove_metric_tables(out_dir, scan_metrics.METRIC_TABLES)
         for scan in used:
             ply_path = out_dir / ply_name_for(scan, kind)
-            for path in (ply_path, ply_path.with_suffix(".log"), _histograms_path(out_dir, scan)):
+            for path in (ply_path, ply_path.with_suffix(".log"),
+                         scan_metrics.histograms_path(out_dir, scan)):
                 path.unlink(missing_ok=True)
     return {}
 
@@ -552,7 +407,7 @@ def run_evaluation(config: Config, out_dir: str | os.PathLike, *, variables: Map
                 record["depth_metrics"] = depth_results[scan] = found
         ply_path = out_dir / ply_name_for(scan, kind)
         if run_fusion or run_metrics:  # written again below where this run has them, else stale
-            _histograms_path(out_dir, scan).unlink(missing_ok=True)
+            scan_metrics.histograms_path(out_dir, scan).unlink(missing_ok=True)
         if run_fusion:
             start = time.perf_counter()
             result = fuse_scene(out_dir / scan, data_root / scan / "pair.txt", fusion_config,
@@ -567,7 +422,7 @@ def run_evaluation(config: Config, out_dir: str | os.PathLike, *, variables: Map
                 record["fusion"]["log"] = os.fspath(ply_path.with_suffix(".log"))
         if run_metrics and ply_path.is_file():
             start = time.perf_counter()
-            found = _cloud_metrics(kind, scan, ply_path, data_root, gt_root, tnt_tau)
+            found = scan_metrics.cloud_metrics(kind, scan, ply_path, data_root, gt_root, tnt_tau)
             if found is not None:
                 family, key, result = found
                 families[family][key] = result
@@ -585,7 +440,7 @@ def run_evaluation(config: Config, out_dir: str | os.PathLike, *, variables: Map
             families["dtu"][number] = result
             summary["per_scan"][deferred[number]["scan"]]["metrics"] = result
         summary["official_metrics_seconds"] = time.perf_counter() - start
-    summary["metrics_files"] = _save_metric_tables(out_dir, config, families, depth_results,
+    summary["metrics_files"] = scan_metrics.save_metric_tables(out_dir, config, families, depth_results,
                                                    tnt_tau)
     if families.get("dtu"):
         summary["dtu_mean"] = metrics.mean_dtu_results(families["dtu"])

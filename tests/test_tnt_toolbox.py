@@ -313,11 +313,11 @@ def test_the_camera_log_of_the_written_cams_reads_back_in_view_id_order(tmp_path
 
 
 def test_evaluation_runs_the_toolbox_with_the_written_cams(tmp_path):
-    from ctmvs_jax.evaluation import _cloud_metrics
+    from ctmvs_jax.scan_metrics import cloud_metrics
 
     s = synthetic_scene(seed=5, scale=0.2)                      # tau 0.01: Barn's
     data, out = write_scene(tmp_path, s, "Barn")
-    family, key, result = _cloud_metrics("tnt", "Barn", out / "Barn.ply", data, data, None)
+    family, key, result = cloud_metrics("tnt", "Barn", out / "Barn.ply", data, data, None)
     assert (family, key, result["tau"], result["tau_from"]) == (
         "tnt", "Barn", 0.01, "the toolbox's per-scene tau")
     assert result["alignment"].startswith("trajectory RANSAC (24 of 24")
@@ -328,9 +328,9 @@ def test_evaluation_runs_the_toolbox_with_the_written_cams(tmp_path):
     assert len(hist["cum_source"]) == len(hist["edges_source"]) - 1 and hist["tau"] == 0.01
     # metrics.json / .md: the transform and the ICP stages recorded, the table of the scalars
     from ctmvs_jax.config import Config
-    from ctmvs_jax.evaluation import _save_metric_tables
+    from ctmvs_jax.scan_metrics import save_metric_tables
 
-    files = _save_metric_tables(out, Config(), {"tnt": {"Barn": result}}, {}, None)
+    files = save_metric_tables(out, Config(), {"tnt": {"Barn": result}}, {}, None)
     saved = json.loads((out / "metrics.json").read_text())["results"]["Barn"]
     np.testing.assert_allclose(saved["transform"], result["transform"])
     assert [stage["fitness"] for stage in saved["icp"]] == [r["fitness"] for r in result["icp"]]
@@ -338,13 +338,13 @@ def test_evaluation_runs_the_toolbox_with_the_written_cams(tmp_path):
     assert "(tau: per scene)" in table and "| fscore |" in table and files["metrics"]
     # without the COLMAP log the start is trans.txt, said in the result; an explicit tau wins
     (data / "Barn" / "Barn_COLMAP_SfM.log").unlink()
-    _, _, result = _cloud_metrics("tnt", "Barn", out / "Barn.ply", data, data, 0.02)
+    _, _, result = cloud_metrics("tnt", "Barn", out / "Barn.ply", data, data, 0.02)
     assert result["alignment"] == "trans.txt (step 1 skipped: no COLMAP SfM log)"
     assert (result["tau"], result["tau_from"]) == (0.02, "tnt_tau")
     # without the crop file: the F-score alone (today's behaviour)
     (data / "Barn" / "Barn.json").unlink()
-    _, _, result = _cloud_metrics("tnt", "Barn", out / "Barn.ply", data, data, None)
+    _, _, result = cloud_metrics("tnt", "Barn", out / "Barn.ply", data, data, None)
     assert result["protocol"].startswith("F-score only") and "alignment" not in result
     # not a training scene and no tau: no F-score
     write_ply(data / "Family" / "Family.ply", s["gt"][:100])
-    assert _cloud_metrics("tnt", "Family", out / "Barn.ply", data, data, None) is None
+    assert cloud_metrics("tnt", "Family", out / "Barn.ply", data, data, None) is None
