@@ -21,7 +21,7 @@ import numpy as np
 from ctmvs_jax.atomic import atomic_path
 
 __all__ = ["colorize", "robust_range", "save_map_png", "depth_png", "confidence_png",
-           "error_png", "INVALID_COLOR"]
+           "error_png", "panel_grid", "INVALID_COLOR"]
 
 #: RGB in [0, 1] of pixels without a value (no depth / no GT).
 INVALID_COLOR = (0.55, 0.55, 0.55)
@@ -121,3 +121,24 @@ def error_png(path: str | os.PathLike, depth: np.ndarray, gt: np.ndarray, max_er
     valid = np.isfinite(gt) & (gt > 0) & np.isfinite(depth)
     return save_map_png(path, np.abs(depth - gt), vmin=0.0, vmax=float(max_error), cmap="magma",
                         label=f"|depth - GT| ({unit})", title=title, mask=valid)
+
+
+def panel_grid(rows, gap: int = 6, label_height: int = 16):
+    """Rows of labelled panels on white, as one PIL image: ``rows`` is a list of rows, each a
+    list of ``(uint8 image [H, W, 3], label)`` of one size; each label is drawn above its panel."""
+    from PIL import Image, ImageDraw
+
+    height, width = rows[0][0][0].shape[:2]
+    columns = max(len(row) for row in rows)
+    canvas = Image.new("RGB", (columns * width + (columns - 1) * gap,
+                               len(rows) * (height + label_height) + (len(rows) - 1) * gap), "white")
+    draw = ImageDraw.Draw(canvas)
+    for r, row in enumerate(rows):
+        top = r * (height + label_height + gap)
+        for k, (image, text) in enumerate(row):
+            if image.shape[:2] != (height, width):
+                raise ValueError(f"panel_grid: panel {text!r} is {image.shape[:2]}, expected "
+                                 f"{(height, width)} like the first")
+            canvas.paste(Image.fromarray(image), (k * (width + gap), top + label_height))
+            draw.text((k * (width + gap) + 3, top + 2), text, fill="black")
+    return canvas

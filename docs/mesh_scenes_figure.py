@@ -12,8 +12,6 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-from PIL import Image, ImageDraw
-
 from ctmvs_jax import visualize
 from ctmvs_jax.data import io
 from ctmvs_jax.data.pfm import read_pfm
@@ -48,15 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     rows = [scene_row(args.out_dir / f"mesh_seed{s}_{args.size}", int(s), args.views, args.view)
             for s in args.seeds.split(",")]
-    height, width = rows[0][0][0].shape[:2]
-    gap, label = 6, 16
-    canvas = Image.new("RGB", (4 * width + 3 * gap, len(rows) * (height + label + gap)), "white")
-    draw = ImageDraw.Draw(canvas)
-    for r, row in enumerate(rows):
-        top = r * (height + label + gap)
-        for k, (image, text) in enumerate(row):
-            canvas.paste(Image.fromarray(image), (k * (width + gap), top + label))
-            draw.text((k * (width + gap) + 2, top + 2), text, fill="black")
+    canvas = visualize.panel_grid(rows)
     args.figure.parent.mkdir(parents=True, exist_ok=True)
     canvas.save(args.figure, optimize=True)
     print(f"wrote {args.figure} ({args.figure.stat().st_size / 1024:.0f} KB)")

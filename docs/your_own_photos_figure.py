@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
-from PIL import Image, ImageDraw
 
 from ctmvs_jax import visualize
 from ctmvs_jax.data import cameras as cam
@@ -67,12 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     side = splat(points, by_depth, cams[other].intrinsic, cams[other].extrinsic, height, width)
     panels = [(photo, f"photo (view {args.view})"), (ref, f"fused cloud, view {args.view}"),
               (side, f"fused cloud, view {other} (depth)")]
-    gap, label = 6, 18
-    canvas = Image.new("RGB", (3 * width + 2 * gap, height + label), "white")
-    draw = ImageDraw.Draw(canvas)
-    for k, (image, text) in enumerate(panels):
-        canvas.paste(Image.fromarray(image), (k * (width + gap), label))
-        draw.text((k * (width + gap) + 4, 3), text, fill="black")
+    canvas = visualize.panel_grid([panels], label_height=18)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     canvas.save(args.out, optimize=True)
     print(f"wrote {args.out} ({args.out.stat().st_size / 1024:.0f} KB, {len(points)} points)")

@@ -9,15 +9,6 @@ import dataclasses
 from .schema import (METHODS, Config, ConfigError, CTMVSNetConfig, DataConfig, EvalConfig,
                      FusionConfig, LossConfig, OptimConfig, TrainConfig)
 
-__all__ = [
-    "PRESETS",
-    "TRAIN_PRESETS",
-    "EVAL_PRESETS",
-    "fusion_preset",
-    "default_fusion",
-    "get_preset",
-    "evaluation_config",
-]
 
 #: Presets of :func:`get_preset`; ``train.py`` trains the first three, ``eval.py`` evaluates
 #: :data:`EVAL_PRESETS`.

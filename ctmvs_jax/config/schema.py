@@ -24,26 +24,6 @@ from typing import Any, Literal, Mapping
 
 from ctmvs_jax.op_forms import resolve_ops
 
-__all__ = [
-    "AttentionKind",
-    "FLOAT32_PARTS",
-    "CTMVSNetConfig",
-    "ConfigError",
-    "DATASETS",
-    "DataConfig",
-    "OptimConfig",
-    "FM_FORMS",
-    "LossConfig",
-    "TrainConfig",
-    "Method",
-    "METHODS",
-    "FusionConfig",
-    "EvalConfig",
-    "Config",
-    "SECTIONS",
-    "MOVED_TRAIN_FIELDS",
-    "upgrade_config_dict",
-]
 
 AttentionKind = Literal["self", "cross"]
 # Parts that CTMVSNetConfig.keep_float32 can keep in float32 under a lower-precision dtype.
