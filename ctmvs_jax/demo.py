@@ -70,14 +70,8 @@ def write_eval_scene(root: str | os.PathLike, scene) -> Path:
     """Write a rendered :class:`~ctmvs_jax.data.scene.Scene` (of either renderer) as
     :func:`make_demo_scene` does: the DTU-eval layout plus ``{scan}/depth_gt``. Returns ``root``."""
     from ctmvs_jax.data.layouts import write_dtu_eval_layout
-    from ctmvs_jax.scene_outputs import write_pfm_atomic
 
-    root = Path(root)
-    write_dtu_eval_layout(root, [scene])
-    for view in range(scene.num_views):
-        write_pfm_atomic(root / scene.name / "depth_gt" / f"{view:08d}.pfm",
-                         np.where(scene.masks[view], scene.depths[view], 0.0))
-    return root
+    return write_dtu_eval_layout(Path(root), [scene], depth_gt=True)
 
 
 def export_checkpoint(checkpoint: str | os.PathLike, out: str | os.PathLike = DEMO_CHECKPOINT,

@@ -167,3 +167,29 @@ def test_the_shipped_checkpoint_does_multi_view_stereo_on_the_other_renderer(tmp
                              scans=["scan11"], run_fusion=False, previews=False, progress=False)
     depth = summary["per_scan"]["scan11"]["depth_metrics"]
     assert depth["within_4"] > 60.0, depth
+
+
+def test_command_line_writes_an_evaluation_data_set(tmp_path, capsys):
+    import dataclasses
+    import json
+
+    from ctmvs_jax.config import evaluation_config, get_preset
+    from ctmvs_jax.data import io
+    from ctmvs_jax.evaluation import build_eval_dataset
+
+    assert mesh_scenes.main([str(tmp_path), "--scenes", "1", "--seed", "20", "--height", "64",
+                             "--width", "64", "--views", "3", "--shared-camera"]) == 0
+    assert json.loads(capsys.readouterr().out)["scenes"] == ["scan21"]
+    scan = tmp_path / "scan21"
+    assert sorted(p.name for p in (scan / "depth_gt").glob("*.pfm")) == [
+        "00000000.pfm", "00000001.pfm", "00000002.pfm"]
+    depth, _ = io.read_pfm(scan / "depth_gt" / "00000001.pfm")
+    cam_1 = io.read_cam(scan / "cams" / "00000001_cam.txt")
+    assert depth.shape == (64, 64) and (depth > 0).mean() > 0.3
+    assert cam_1.depth_min == 425.0
+    assert (tmp_path / "Points" / "stl" / "stl021_total.ply").is_file()
+    config = evaluation_config(get_preset("synthetic"))
+    data = dataclasses.replace(config.data, root=str(tmp_path), num_views=3, max_h=64, max_w=64)
+    dataset = build_eval_dataset(data, io.read_list(tmp_path / "test.txt"))  # as eval.py
+    dataset.validate()  # images, cams, pair.txt as eval.py reads them
+    assert len(dataset) == 3

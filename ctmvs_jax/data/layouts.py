@@ -148,12 +148,14 @@ def write_dtu_train_layout(root, scenes: Sequence["Scene"], val_scans: Sequence[
     return root
 
 
-def write_dtu_eval_layout(root, scenes: Sequence["Scene"], light: int = DTU_EVAL_LIGHT) -> Path:
+def write_dtu_eval_layout(root, scenes: Sequence["Scene"], light: int = DTU_EVAL_LIGHT,
+                          depth_gt: bool = False) -> Path:
     """Write ``scenes`` in the DTU evaluation (MVSNet test) layout under ``root``.
 
     Images are lighting condition ``light`` (DTU's test set uses 3) as JPEG, cams carry the
     full-resolution intrinsics and the ``425 2.5`` depth line, and each scan's GT cloud goes to
-    ``Points/stl/stl{NNN}_total.ply``.
+    ``Points/stl/stl{NNN}_total.ply``. ``depth_gt`` adds ``{scan}/depth_gt/{vid:08}.pfm`` (the GT
+    depth, 0 where none), which evaluation reads for its depth-map metrics.
     """
     root = _mkdir(Path(root))
     for s in scenes:
@@ -164,6 +166,10 @@ def write_dtu_eval_layout(root, scenes: Sequence["Scene"], light: int = DTU_EVAL
             write_cam(cam_dir / f"{v:08d}_cam.txt",
                       Camera(s.extrinsics[v], s.intrinsics[v], s.depth_min, s.depth_interval))
         write_pair(root / s.name / "pair.txt", s.pairs())
+        if depth_gt:
+            gt_dir = _mkdir(root / s.name / "depth_gt")
+            for v in range(s.num_views):
+                write_pfm(gt_dir / f"{v:08d}.pfm", np.where(s.masks[v], s.depths[v], 0.0))
         write_ply(root / "Points" / "stl" / f"stl{_scan_number(s.name):03d}_total.ply",
                   s.points, s.point_colors)
     write_list(root / "test.txt", [s.name for s in scenes])

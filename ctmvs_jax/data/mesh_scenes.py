@@ -12,7 +12,9 @@ do about as well on these as on its own renderer's held-out scenes; one that lea
 renderer will not.
 
     scene = make_mesh_scene(seed=3, height=128, width=160, num_views=7)
-    write_dtu_eval_layout("data/mesh", [scene])  # then eval.py / benchmarks/eval_heldout.py
+    write_dtu_eval_layout("data/mesh", [scene], depth_gt=True)  # then eval.py --data data/mesh
+
+or ``python -m ctmvs_jax.data.mesh_scenes data/mesh --scenes 3`` (:func:`main`).
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ PHOTOS = ("coins", "page", "clock", "text", "retina", "colorwheel", "cell", "mic
 SUPERSAMPLE = 4  # samples per pixel side (the training renderer: 3, centred)
 CREASE_DEGREES = 35.0  # edges sharper than this are shaded flat (boxes, caps), others smooth
 
-__all__ = ["make_mesh_scene", "mesh_textures", "scene_mesh", "PHOTOS"]
+__all__ = ["make_mesh_scene", "mesh_textures", "scene_mesh", "main", "PHOTOS"]
 
 
 def _square(image: np.ndarray) -> np.ndarray:
@@ -297,3 +299,38 @@ def make_mesh_scene(seed: int, height: int = 128, width: int = 160, num_views: i
     return Scene(name=name or f"scan{seed}", seed=seed, images=images, depths=depths, masks=masks,
                  intrinsics=intrinsics, extrinsics=extrinsics, points=points, point_colors=colors,
                  pair_scores=scores)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m ctmvs_jax.data.mesh_scenes OUT``: mesh scenes in the DTU-eval layout, with
+    their GT clouds and GT depth maps, for ``eval.py --preset synthetic --data OUT``."""
+    import argparse
+    import json
+    import time
+    from pathlib import Path
+
+    from .layouts import write_dtu_eval_layout
+
+    parser = argparse.ArgumentParser(prog="python -m ctmvs_jax.data.mesh_scenes",
+                                     description=main.__doc__.split("\n")[0].split(": ", 1)[1])
+    parser.add_argument("out", type=Path, help="output folder (the data root for eval.py)")
+    parser.add_argument("--scenes", type=int, default=2, help="number of scenes (default 2)")
+    parser.add_argument("--seed", type=int, default=100, help="scene k gets seed SEED + k")
+    parser.add_argument("--height", type=int, default=128)
+    parser.add_argument("--width", type=int, default=160)
+    parser.add_argument("--views", type=int, default=7)
+    parser.add_argument("--shared-camera", action="store_true",
+                        help="one focal length and principal point for every view")
+    args = parser.parse_args(argv)
+    start = time.perf_counter()
+    scenes = [make_mesh_scene(args.seed + k, args.height, args.width, args.views,
+                              shared_camera=args.shared_camera)
+              for k in range(1, args.scenes + 1)]
+    write_dtu_eval_layout(args.out, scenes, depth_gt=True)
+    print(json.dumps({"out": str(args.out), "scenes": [s.name for s in scenes],
+                      "seconds": round(time.perf_counter() - start, 2)}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
