@@ -610,6 +610,13 @@ def test_command_line_passes_the_sfm_options(tmp_path, monkeypatch, capsys):
     photos = ["--images", str(tmp_path), "--out", str(tmp_path.parent / "scene")]
     assert colmap.main(photos) == 2
     assert colmap.main(photos + ["--no-guided-matching", "--peak-threshold", "0.01"]) == 2
+    assert colmap.main(photos + ["--camera-mode", "per-image"]) == 2
     assert "stopped by the test" in capsys.readouterr().err
-    options = [(call["guided_matching"], call["peak_threshold"]) for call in calls]
-    assert options == [(True, colmap.PEAK_THRESHOLD), (False, 0.01)]
+    options = [(call["guided_matching"], call["peak_threshold"], call["camera_mode"])
+               for call in calls]
+    assert options == [(True, colmap.PEAK_THRESHOLD, "single"), (False, 0.01, "single"),
+                       (True, colmap.PEAK_THRESHOLD, "per-image")]
+    with pytest.raises(SystemExit):  # argparse: not one of the modes
+        colmap.main(photos + ["--camera-mode", "per-camera"])
+    assert "invalid choice: 'per-camera'" in capsys.readouterr().err
+    assert list(colmap.CAMERA_MODES) == ["single", "per-image", "per-folder"]

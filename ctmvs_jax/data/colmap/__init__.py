@@ -21,7 +21,7 @@ from .formats import (MODEL_FILES, POINT2D_DTYPE, read_cameras_binary, read_came
                       read_points3d_text)
 from .model import (CAMERA_MODEL_IDS, CAMERA_MODELS, CameraModel, ColmapCamera, ColmapImage,
                     ColmapModel, Points3D, UnsupportedCameraError, qvec_to_rotmat, rotmat_to_qvec)
-from .sfm import (EXHAUSTIVE_MAX_IMAGES, GUIDED_MATCHING, PEAK_THRESHOLD, SfmError, SfmResult,
+from .sfm import (CAMERA_MODES, EXHAUSTIVE_MAX_IMAGES, GUIDED_MATCHING, PEAK_THRESHOLD, SfmError, SfmResult,
                   reconstruct, require_pycolmap)
 from .cli import main
 
@@ -32,7 +32,7 @@ __all__ = [
     "read_images_binary", "read_points3d_text", "read_points3d_binary", "pinhole_intrinsic",
     "observations", "observation_depths", "check_observations", "depth_ranges", "view_selection",
     "float32_pixel_error", "image_paths", "camera_distance_scale", "scaled_model",
-    "ConversionResult", "convert", "EXHAUSTIVE_MAX_IMAGES", "GUIDED_MATCHING", "PEAK_THRESHOLD",
+    "ConversionResult", "convert", "CAMERA_MODES", "EXHAUSTIVE_MAX_IMAGES", "GUIDED_MATCHING", "PEAK_THRESHOLD",
     "SfmError", "SfmResult",
     "reconstruct", "require_pycolmap", "main",
 ]

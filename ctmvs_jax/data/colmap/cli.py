@@ -4,7 +4,8 @@ Usage::
 
     # photos -> structure from motion (pycolmap) -> scene
     python -m ctmvs_jax.data.colmap --images PHOTOS --out my_scene/scan1 [--camera-model M]
-        [--matcher auto|exhaustive|sequential] [--scale-from-cameras A.jpg B.jpg 250]
+        [--camera-mode single|per-image|per-folder] [--matcher auto|exhaustive|sequential]
+        [--scale-from-cameras A.jpg B.jpg 250]
     # an existing (undistorted) sparse model, text or binary -> scene
     python -m ctmvs_jax.data.colmap SPARSE_DIR IMAGES_DIR my_scene/scan1
     python -m ctmvs_jax.data.colmap --sparse SPARSE_DIR --images IMAGES_DIR --out my_scene/scan1
@@ -25,8 +26,8 @@ from pathlib import Path
 
 from ..io import MVSFormatError
 from .conversion import convert
-from .sfm import (CAMERA_MODELS_FOR_SFM, EXHAUSTIVE_MAX_IMAGES, PEAK_THRESHOLD, SfmError,
-                  reconstruct)
+from .sfm import (CAMERA_MODELS_FOR_SFM, CAMERA_MODES, EXHAUSTIVE_MAX_IMAGES, PEAK_THRESHOLD,
+                  SfmError, reconstruct)
 
 __all__ = ["build_parser", "main"]
 
@@ -54,8 +55,12 @@ def build_parser() -> argparse.ArgumentParser:
                                                     "images/points3D .bin or .txt): no SfM")
     sfm = parser.add_argument_group("structure from motion (--images without --sparse)")
     sfm.add_argument("--camera-model", choices=CAMERA_MODELS_FOR_SFM, default="SIMPLE_RADIAL",
-                     help="camera model shared by all photos (default SIMPLE_RADIAL; PINHOLE for "
-                          "already undistorted images)")
+                     help="camera model of each estimated camera (default SIMPLE_RADIAL; "
+                          "PINHOLE for already undistorted images)")
+    sfm.add_argument("--camera-mode", choices=tuple(CAMERA_MODES), default="single",
+                     help="which photos share a camera: single (default; all photos, one size "
+                          "and zoom), per-image (zoom changes, several cameras, mixed sizes), "
+                          "per-folder (one camera per subfolder of PHOTOS)")
     sfm.add_argument("--matcher", choices=("auto", "exhaustive", "sequential"), default="auto",
                      help=f"auto: exhaustive up to {EXHAUSTIVE_MAX_IMAGES} images, else sequential "
                           f"in file-name order (default auto)")
@@ -144,7 +149,8 @@ def main(argv: list[str] | None = None) -> int:
             result = convert(sparse, images, out, **options)
         else:
             result = reconstruct(images, out, camera_model=args.camera_model,
-                                 matcher=args.matcher, max_image_size=args.max_image_size,
+                                 camera_mode=args.camera_mode, matcher=args.matcher,
+                                 max_image_size=args.max_image_size,
                                  max_num_features=args.max_features,
                                  peak_threshold=args.peak_threshold,
                                  guided_matching=not args.no_guided_matching,
