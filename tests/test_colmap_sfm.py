@@ -28,8 +28,17 @@ undistortion). Checks:
   every sweep 1.8x too deep (a wrong depth range). The
   network is the weakest link here, so the bound is loose; the cameras are checked tightly
   through the GT depth maps above;
-- the errors: pycolmap missing, fewer than 3 photos, mixed sizes, no overlap, too few images
-  registered -- and no output folder (nor temporary sibling) is left behind by a failure.
+- ``camera_mode="per-image"`` on a second photo set of the same scene and poses, each view
+  with its own focal length (``ZOOM``: 0.45-0.575x the scene's): one camera per photo in
+  ``sfm.json``, centres within 2 % and rotations within 2 degrees (measured 0.97 % and 1.17
+  degrees on 2026-12-25; the default single camera on these photos: 13.4 % and 10.4, checked
+  in a slow test), relative focal lengths within 3 % (1.5 %); the views, of different sizes
+  after per-camera undistortion, load with the ``general`` loader with their K scaled alike;
+- the errors: pycolmap missing, fewer than 3 photos, mixed sizes (per camera mode: any for
+  "single", within a folder for "per-folder", and a folder whose images other folders' names
+  interrupt), photos COLMAP skipped or gave other cameras than the mode says, no overlap, too
+  few images registered -- and no output folder (nor temporary sibling) is left behind by a
+  failure.
 
 pycolmap is in the ``test`` extra: the module is skipped without it locally, and fails in CI.
 """
@@ -47,7 +56,8 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from conftest import REPO_ROOT, full_xla_optimization
-from ctmvs_jax import demo, fusion
+from ctmvs_jax import demo, evaluation, fusion
+from ctmvs_jax.config import DataConfig
 from ctmvs_jax.data import cameras as cam
 from ctmvs_jax.data import colmap, io, synthetic
 
@@ -60,6 +70,9 @@ except ImportError:
 
 SEED, H, W, V = 11, 256, 320, 14
 BLANK = "zz_blank.png"
+# The second photo set's focal lengths over the scene's: half (a wider view, ~42-52 degrees
+# across, as phone photos) times 0.9-1.15 in shuffled order (a zoom change between neighbours).
+ZOOM = 0.5 * np.linspace(0.9, 1.15, V)[np.random.default_rng(0).permutation(V)]
 
 
 def umeyama(src: np.ndarray, dst: np.ndarray):
@@ -112,14 +125,10 @@ def sfm(photos, tmp_path_factory):
 def converted(sfm, scene):
     """Per converted view: GT index, cams; the similarity COLMAP -> GT; the scene size."""
     out = sfm.out
-    names = (out / "image_names.txt").read_text().split()
-    gt_index = [int(n[5:7]) for n in names]
-    cams = [io.read_cam(out / "cams" / f"{v:08d}_cam.txt") for v in range(len(names))]
-    extrinsics = np.stack([c.extrinsic for c in cams]).astype(np.float64)
-    intrinsics = np.stack([c.intrinsic for c in cams]).astype(np.float64)
+    names, gt_index, extrinsics, intrinsics = converted_cams(out)
     similarity = umeyama(cam.camera_centers(extrinsics),
                          cam.camera_centers(scene.extrinsics[gt_index].astype(np.float64)))
-    size = float(np.linalg.norm(scene.points.max(0) - scene.points.min(0)))
+    size = scene_size(scene)
     return dict(names=names, gt_index=gt_index, extrinsics=extrinsics, intrinsics=intrinsics,
                 similarity=similarity, size=size, tree=cKDTree(scene.points))
 
@@ -139,19 +148,48 @@ def test_layout_and_dropped_photo(sfm, photos):
     assert meta["dropped"] == [BLANK] and set(meta["seconds"]) == set(colmap.sfm.PHASES)
     assert meta["settings"]["guided_matching"] is colmap.GUIDED_MATCHING is True
     assert meta["settings"]["peak_threshold"] == colmap.PEAK_THRESHOLD
+    # Single mode: "camera" (read by older code: model, width, height, params) is the one camera.
+    assert meta["settings"]["camera_mode"] == sfm.camera_mode == "single"
+    assert meta["camera"] == meta["cameras"][0] == sfm.camera and len(meta["cameras"]) == 1
+    assert meta["camera"]["model"] == "SIMPLE_RADIAL" and len(meta["camera"]["params"]) == 4
+    assert meta["camera"]["images"] == sfm.registered
+    assert (meta["camera"]["width"], meta["camera"]["height"]) == (W, H)
     assert colmap.read_model(out / "sparse").cameras[1].model == "PINHOLE"  # undistorted
     assert sorted(p.name for p in out.parent.iterdir()) == ["scan1"]  # no temporary folders
 
 
-def test_cameras_match_the_gt_up_to_a_similarity(scene, converted):
-    s, rot, t = converted["similarity"]
-    centers = cam.camera_centers(converted["extrinsics"])
-    gt_ext = scene.extrinsics[converted["gt_index"]].astype(np.float64)
+def pose_errors(extrinsics: np.ndarray, gt_extrinsics: np.ndarray, size: float):
+    """``(centre errors / size [V], rotation errors in degrees [V])`` of world-to-camera
+    ``extrinsics`` against the GT after the similarity (Umeyama) of the camera centres."""
+    extrinsics = np.asarray(extrinsics, np.float64)
+    centers = cam.camera_centers(extrinsics)
+    gt_ext = np.asarray(gt_extrinsics, np.float64)
+    s, rot, t = umeyama(centers, cam.camera_centers(gt_ext))
     errors = np.linalg.norm(s * centers @ rot.T + t - cam.camera_centers(gt_ext), axis=1)
-    assert errors.max() < 0.01 * converted["size"], errors / converted["size"]
     # World-to-camera rotations: R_gt ~ R_colmap rot^T.
-    rel = converted["extrinsics"][:, :3, :3] @ rot.T @ gt_ext[:, :3, :3].transpose(0, 2, 1)
+    rel = extrinsics[:, :3, :3] @ rot.T @ gt_ext[:, :3, :3].transpose(0, 2, 1)
     angles = np.degrees(np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    return errors / size, angles
+
+
+def converted_cams(out):
+    """``(names, GT view index, extrinsics [V, 4, 4], intrinsics [V, 3, 3])`` (float64) of a
+    converted scene folder."""
+    names = (out / "image_names.txt").read_text().split()
+    cams = [io.read_cam(out / "cams" / f"{v:08d}_cam.txt") for v in range(len(names))]
+    return (names, [int(n[5:7]) for n in names],
+            np.stack([c.extrinsic for c in cams]).astype(np.float64),
+            np.stack([c.intrinsic for c in cams]).astype(np.float64))
+
+
+def scene_size(scene) -> float:
+    return float(np.linalg.norm(scene.points.max(0) - scene.points.min(0)))
+
+
+def test_cameras_match_the_gt_up_to_a_similarity(scene, converted):
+    errors, angles = pose_errors(converted["extrinsics"], scene.extrinsics[converted["gt_index"]],
+                                 converted["size"])
+    assert errors.max() < 0.01, errors
     assert angles.max() < 1.0, angles
 
 
@@ -234,6 +272,117 @@ def test_eval_on_the_converted_scene_gives_a_cloud_on_the_gt(sfm, converted, tmp
     assert np.median(distances) < 0.10, np.median(distances)
 
 
+# ------------------------------------------------------------------------- per-image cameras (zoom)
+
+@pytest.fixture(scope="module")
+def zoomed(scene, tmp_path_factory):
+    """The same scene and poses photographed with a focal length per view (:data:`ZOOM` times
+    the scene's, principal point at the centre): ``(photos folder, intrinsics [V, 3, 3])``."""
+    folder = tmp_path_factory.mktemp("zoomed_photos")
+    intrinsics = scene.intrinsics.astype(np.float64)
+    intrinsics[:, 0, 0] *= ZOOM
+    intrinsics[:, 1, 1] *= ZOOM
+    with full_xla_optimization():  # as the scene fixture: COLMAP's matches follow single pixels
+        for v in range(V):
+            _, images = scene.render(intrinsics[v].astype(np.float32), scene.extrinsics[v], H, W,
+                                     shade=True)
+            io.write_image(folder / f"view_{v:02d}.png", images[0])
+    return folder, intrinsics
+
+
+@pytest.fixture(scope="module")
+def zoomed_sfm(zoomed, tmp_path_factory):
+    out = tmp_path_factory.mktemp("zoomed_scenes") / "scan1"
+    return colmap.reconstruct(zoomed[0], out, camera_mode="per-image", progress=False,
+                              num_threads=1)
+
+
+def test_per_image_cameras_recover_per_view_focal_lengths(scene, zoomed, zoomed_sfm):
+    """``camera_mode="per-image"`` on photos whose focal lengths differ (:data:`ZOOM`): one
+    camera per photo, recorded in ``sfm.json``; poses and relative focal lengths recovered.
+
+    Measured 2026-12-25: camera centres at most 0.97 % of the scene size off (median 0.33 %),
+    rotations 1.17 degrees; each view's focal length over the true one within 1.5 % of their
+    median (which is 0.96: SIMPLE_RADIAL trades focal length against k1 ~ +0.05 on these
+    undistorted renders). The GT depths fused through these cams (as
+    ``test_gt_depth_fused_with_the_converted_cams_lies_on_the_gt``, per-view distortion) kept
+    76 % of the pixels at a median 0.38 % of the scene size from the GT. The same photos with
+    one camera (``"single"``, the default; ``test_one_camera_for_zoomed_photos_is_wrong``):
+    centres 13.4 % off, rotations 10.4 degrees, no fused pixel. Other shuffles of the factors
+    (rng 1, 2): 0.92 % / 1.12 %, 0.67 / 1.08 degrees (one camera, rng 1: 11.4 %). At the scene's
+    own narrow field of view (25 degrees across, 2x these focal lengths) the per-photo focal
+    lengths are weakly determined: one or two views at the ends of the rig's rows 10-15 % off
+    in focal length, centres 8.7-9.3 % off over three orders of the zooms, and 6.9 % with one
+    true focal length for all (single mode there: 0.33 %), so the test photographs wider.
+    """
+    out = zoomed_sfm.out
+    assert zoomed_sfm.camera_mode == "per-image" and len(zoomed_sfm.registered) == V
+    assert zoomed_sfm.camera is None and len(zoomed_sfm.cameras) == V
+    meta = json.loads((out / "sfm.json").read_text())
+    assert meta["settings"]["camera_mode"] == "per-image" and "camera" not in meta
+    assert [c["images"] for c in meta["cameras"]] == [[n] for n in zoomed_sfm.registered]
+    assert meta["settings"]["image_size"] == [W, H]
+    names, gt_index, extrinsics, intrinsics = converted_cams(out)
+    errors, angles = pose_errors(extrinsics, scene.extrinsics[gt_index], scene_size(scene))
+    assert errors.max() < 0.02, np.round(errors, 4)
+    assert angles.max() < 2.0, np.round(angles, 2)
+    focal = intrinsics[:, 0, 0] / zoomed[1][gt_index, 0, 0]
+    relative = focal / np.median(focal)  # one camera: 1 / ZOOM * const, 0.89-1.14
+    assert np.abs(relative - 1.0).max() < 0.03, np.round(relative, 3)
+
+
+def test_views_of_different_sizes_load_with_the_general_loader(zoomed_sfm):
+    """Undistortion sizes each camera's view from its own distortion: the converted views
+    differ in size (measured 245x307 to 256x321 here, 2026-12-25), and the evaluation loader
+    (``general``, one size per scan as eval.py builds it: 224x320 here) resizes each one with
+    its K scaled alike. Through the loaded matrices COLMAP's points land where the view's own
+    cam puts them, scaled to the loaded size (float32 rounding), and on COLMAP's keypoints so
+    scaled: per-view medians measured 0.11-0.38 px (the model's own residuals at the views'
+    sizes: 0.12-0.40 px); the view's K left unscaled: 14.6-21.6 px."""
+    out = zoomed_sfm.out
+    names = (out / "image_names.txt").read_text().split()
+    sizes = [io.image_header_size(out / "images" / f"{v:08d}.jpg") for v in range(len(names))]
+    assert len(set(sizes)) > 1, sizes
+    config = DataConfig(dataset="general", root=str(out.parent), num_views=3, max_h=H, max_w=W,
+                        interval_scale=1.0)
+    dataset = evaluation.build_eval_dataset(config, scans=[out.name])
+    model = colmap.read_model(out / "sparse")
+    by_name = {image.name: image for image in model.images.values()}
+    row_of = {int(i): r for r, i in enumerate(model.points.ids)}
+    shapes, medians = set(), []
+    for index in range(len(dataset)):
+        sample = dataset[index]
+        height, width = sample["images"].shape[2:]
+        shapes.add((height, width))
+        proj = sample["proj_matrices"]["stage3"]  # at the loaded images' size
+        for n, v in enumerate(sample["view_ids"].tolist()):
+            image = by_name[names[v]]
+            seen = image.point3d_ids >= 0
+            xyz = model.points.xyz[[row_of[int(i)] for i in image.point3d_ids[seen]]]
+            scale = np.array([width / sizes[v][1], height / sizes[v][0]])
+            loaded = np.stack(cam.project(xyz, proj[n, 1, :3, :3], proj[n, 0])[:2], -1)
+            own = io.read_cam(out / "cams" / f"{v:08d}_cam.txt")
+            at_own_size = np.stack(cam.project(xyz, own.intrinsic, own.extrinsic)[:2], -1)
+            np.testing.assert_allclose(loaded, at_own_size * scale, atol=0.01)
+            errors = np.linalg.norm(loaded - (image.xys[seen] - 0.5) * scale, axis=1)
+            medians.append(np.median(errors))
+    assert len(shapes) == 1, shapes
+    assert max(medians) < 0.6, np.round(medians, 3)
+
+
+@pytest.mark.slow
+def test_one_camera_for_zoomed_photos_is_wrong(scene, zoomed, tmp_path):
+    """The evidence that ``camera_mode`` is needed: the default single camera on the zoomed
+    photos (measured 2026-12-25: centres 13.4 % of the scene size off, rotations 10.4 degrees;
+    per-image: 0.97 %). An extra SfM run (~8 s), hence slow."""
+    result = colmap.reconstruct(zoomed[0], tmp_path / "scan1", progress=False, num_threads=1)
+    assert result.camera_mode == "single" and len(result.cameras) == 1
+    assert result.camera == result.cameras[0]
+    _, gt_index, extrinsics, _ = converted_cams(result.out)
+    errors, _ = pose_errors(extrinsics, scene.extrinsics[gt_index], scene_size(scene))
+    assert errors.max() > 0.05, np.round(errors, 4)
+
+
 # ---------------------------------------------------------------------------------------------- errors
 
 def test_pycolmap_missing_names_the_extra(photos, tmp_path, monkeypatch, capsys):
@@ -295,3 +444,70 @@ def test_too_few_registered_names_the_dropped_photos(scene, tmp_path, capsys):
     assert dropped[:2] == ["blank_0.png", "blank_1.png"], err
     assert set(dropped) <= {p.name for p in photos.iterdir()}, err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["photos"]
+
+
+def test_camera_modes_check_the_photos_up_front(scene, tmp_path, capsys):
+    photos = tmp_path / "photos"
+    for folder, image in (("cam_a", scene.images[0, 0]), ("cam_b", scene.images[1, 0][::2, ::2])):
+        (photos / folder).mkdir(parents=True)
+        for k in range(2):
+            io.write_image(photos / folder / f"{k}.png", image)
+    names = colmap.sfm.list_images(photos)
+    with pytest.raises(colmap.SfmError, match=r"mixed sizes .*camera_mode='per-image'"):
+        colmap.sfm.check_photos(photos, names, "single")
+    sizes = {(W, H): ["cam_a/0.png", "cam_a/1.png"],
+             (W // 2, H // 2): ["cam_b/0.png", "cam_b/1.png"]}
+    assert colmap.sfm.check_photos(photos, names, "per-image") == sizes
+    assert colmap.sfm.check_photos(photos, names, "per-folder") == sizes
+    io.write_image(photos / "cam_b" / "odd.png", scene.images[2, 0])
+    with pytest.raises(colmap.SfmError, match=rf"per-folder.*mixed sizes \(folder cam_b: "
+                                              rf"{W // 2}x{H // 2}: 2 \(cam_b/0.png, "
+                                              rf"cam_b/1.png\); {W}x{H}: 1 \(cam_b/odd.png\)\)"):
+        colmap.sfm.check_photos(photos, colmap.sfm.list_images(photos), "per-folder")
+    (photos / "cam_b" / "odd.png").unlink()
+    for name in ("a.png", "z.png"):  # top-level photos sorting before and after the subfolders
+        io.write_image(photos / name, scene.images[3, 0])
+    args = ["--images", str(photos), "--out", str(tmp_path / "scene"), "--camera-mode",
+            "per-folder"]
+    assert colmap.main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert ("z.png (in the top folder) sorts after cam_b/1.png (in folder cam_b) and a.png "
+            "before it" in err), err
+    with pytest.raises(ValueError, match="camera_mode must be one of single, per-image, "
+                                         "per-folder, got 'per-camera'"):
+        colmap.reconstruct(photos, tmp_path / "scene", camera_mode="per-camera", progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["photos"]
+
+
+def test_camera_assignment_is_checked_after_extraction(tmp_path):
+    """pycolmap 4.2.1's per-folder mode gives an image of a folder it has seen before the
+    previous image's camera: top-level ``a.png``, ``cam_a/*``, ``z.png`` put ``z.png`` on
+    cam_a's camera (``check_photos`` refuses that layout up front), and it skips an image whose
+    size differs from its folder's camera. ``check_camera_assignment`` catches both."""
+    photos = tmp_path / "photos"
+    (photos / "cam_a").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    names = ["a.png", "cam_a/0.png", "cam_a/1.png", "z.png"]
+    for name in names:
+        io.write_image(photos / name, rng.integers(0, 256, (64, 80, 3), dtype=np.uint8))
+    options = pycolmap.FeatureExtractionOptions()
+    options.num_threads = 1
+
+    def extract(database, image_names):
+        pycolmap.extract_features(database, photos, image_names=image_names,
+                                  camera_mode=pycolmap.CameraMode.PER_FOLDER,
+                                  extraction_options=options)
+
+    extract(tmp_path / "interrupted.db", names)
+    with pytest.raises(colmap.SfmError, match=r"cameras other than camera_mode='per-folder' "
+                                              r"means \(2 camera\(s\), expected 2; 2 not as "
+                                              r"expected, e.g. one for a.png\)"):
+        colmap.sfm.check_camera_assignment(tmp_path / "interrupted.db", photos, names,
+                                           "per-folder")
+    io.write_image(photos / "cam_a" / "2.png", rng.integers(0, 256, (60, 80, 3), dtype=np.uint8))
+    names = ["cam_a/0.png", "cam_a/1.png", "cam_a/2.png"]
+    extract(tmp_path / "odd_size.db", names)
+    with pytest.raises(colmap.SfmError, match=r"skipped 1 image\(s\): cam_a/2.png"):
+        colmap.sfm.check_camera_assignment(tmp_path / "odd_size.db", photos, names, "per-folder")
+    colmap.sfm.check_camera_assignment(tmp_path / "odd_size.db", photos, names[:2], "per-folder")
