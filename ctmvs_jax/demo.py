@@ -41,7 +41,7 @@ COMPARED = (("depth_metrics", "abs_err", "depth abs error (mm)"),
             ("metrics", "overall", "cloud overall (mm)"),
             ("fusion", "total_points", "fused points"))
 
-__all__ = ["DEMO_CHECKPOINT", "DEMO_SEED", "demo_checkpoint", "make_demo_scene", "demo_config",
+__all__ = ["DEMO_CHECKPOINT", "DEMO_SEED", "DEMO_RENDERERS", "demo_checkpoint", "make_demo_scene", "demo_config",
            "export_checkpoint", "compare_runs", "gt_depth_cloud", "run_demo"]
 
 
@@ -56,13 +56,29 @@ def demo_checkpoint() -> Path:
     return DEMO_CHECKPOINT
 
 
-def make_demo_scene(root: str | os.PathLike, seed: int = DEMO_SEED, height: int = DEMO_HEIGHT,
-                    width: int = DEMO_WIDTH, num_views: int = DEMO_VIEWS) -> Path:
-    """A synthetic scene in the DTU-eval layout under ``root`` (``scan{seed}``, GT cloud in
-    ``Points/stl``) plus its GT depth maps ``scan{seed}/depth_gt/{vid:08}.pfm``. Returns ``root``."""
-    from ctmvs_jax.data import synthetic
+DEMO_RENDERERS = ("analytic", "mesh")
 
-    scene = synthetic.generate_scene(seed, height=height, width=width, num_views=num_views)
+
+def make_demo_scene(root: str | os.PathLike, seed: int = DEMO_SEED, height: int = DEMO_HEIGHT,
+                    width: int = DEMO_WIDTH, num_views: int = DEMO_VIEWS,
+                    renderer: str = "analytic") -> Path:
+    """A synthetic scene in the DTU-eval layout under ``root`` (``scan{seed}``, GT cloud in
+    ``Points/stl``) plus its GT depth maps ``scan{seed}/depth_gt/{vid:08}.pfm``. Returns ``root``.
+
+    ``renderer``: ``"analytic"``, the training stream's kind of scene
+    (:mod:`ctmvs_jax.data.synthetic`), or ``"mesh"``, the second, independent renderer's
+    (:mod:`ctmvs_jax.data.mesh_scenes`), which no training run sees."""
+    if renderer == "mesh":
+        from ctmvs_jax.data.mesh_scenes import make_mesh_scene
+
+        scene = make_mesh_scene(seed, height, width, num_views)
+    elif renderer == "analytic":
+        from ctmvs_jax.data import synthetic
+
+        scene = synthetic.generate_scene(seed, height=height, width=width, num_views=num_views)
+    else:
+        raise ValueError(f"make_demo_scene: renderer must be one of {', '.join(DEMO_RENDERERS)}, "
+                         f"got {renderer!r}")
     return write_eval_scene(root, scene)
 
 
@@ -175,9 +191,10 @@ def demo_config(data_root: str | os.PathLike, height: int = DEMO_HEIGHT, width: 
 def run_demo(out_dir: str | os.PathLike, checkpoint: str | os.PathLike | None = None,
              overrides: list[str] | None = None, *, compare_untrained: bool = True,
              progress: bool = True, fusion: str | None = None, overwrite: bool = False,
-             height: int = DEMO_HEIGHT, width: int = DEMO_WIDTH) -> dict:
-    """Generate the demo scene (``height x width``) into ``out_dir/data`` and evaluate it into
-    ``out_dir``.
+             height: int = DEMO_HEIGHT, width: int = DEMO_WIDTH,
+             renderer: str = "analytic") -> dict:
+    """Generate the demo scene (``height x width``, ``renderer``: :func:`make_demo_scene`) into
+    ``out_dir/data`` and evaluate it into ``out_dir``.
 
     ``synthetic`` preset (``overrides``: ``section.field=value``, :mod:`ctmvs_jax.overrides`), its
     fusion (normal) or ``fusion``'s official thresholds, depth metrics against the GT depth maps and
@@ -198,7 +215,7 @@ def run_demo(out_dir: str | os.PathLike, checkpoint: str | os.PathLike | None = 
     from ctmvs_jax.predictor import Predictor
 
     out_dir = Path(out_dir)
-    data = make_demo_scene(out_dir / "data", height=height, width=width)
+    data = make_demo_scene(out_dir / "data", height=height, width=width, renderer=renderer)
     config = demo_config(data, height, width, overrides, fusion)
     fusion_config = config.fusion
     checkpoint = Path(checkpoint) if checkpoint is not None else demo_checkpoint()
@@ -224,7 +241,8 @@ def run_demo(out_dir: str | os.PathLike, checkpoint: str | os.PathLike | None = 
     gt = gt_depth_cloud(data, scan, fusion_config, out_dir / "gt_depth")
     rows = compare_runs(summary, untrained, scan, gt)
     write_json(out_dir / "demo_comparison.json", rows)
-    setting = f"{height}x{width}, {config.data.num_views} views per depth map"
+    setting = (f"{height}x{width}, {config.data.num_views} views per depth map"
+               f"{', the mesh renderer' if renderer == 'mesh' else ''}")
     atomic_write_bytes(out_dir / "demo_comparison.md",
                        _comparison_markdown(rows, scan, setting).encode())
     summary["comparison"] = rows

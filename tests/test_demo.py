@@ -97,3 +97,31 @@ def test_demo_checkpoint_is_far_better_than_the_untrained_network(demo_run):
     # DTU's test setting, N=5 per depth map (the preset's eval.num_views), not the training N=3
     assert summary["data"]["num_views"] == get_preset("synthetic").eval.num_views == 5
     assert "5 views per depth map" in (out / "demo_comparison.md").read_text()
+
+
+def test_demo_renderer_mesh_reaches_the_scene_generator(monkeypatch, tmp_path):
+    """``eval.py --demo --demo-renderer mesh`` evaluates a scene of the second renderer: the flag
+    reaches :func:`demo.run_demo`, and :func:`demo.make_demo_scene` writes that renderer's scene."""
+    from ctmvs_jax.cli import eval as eval_cli
+
+    seen = {}
+
+    def fake_run_demo(out_dir, checkpoint, overrides, **kwargs):
+        seen.update(kwargs)
+        return {"per_scan": {}}
+
+    monkeypatch.setattr(demo, "run_demo", fake_run_demo)
+    monkeypatch.setattr(eval_cli, "report", lambda summary: None)
+    assert eval_cli.main(["--demo", "--demo-renderer", "mesh", "--out", str(tmp_path / "o"),
+                          "--no-compilation-cache"]) == 0
+    assert seen["renderer"] == "mesh"
+    from ctmvs_jax.data.mesh_scenes import make_mesh_scene
+
+    root = demo.make_demo_scene(tmp_path / "data", seed=3, height=32, width=40, num_views=3,
+                                renderer="mesh")
+    scene = make_mesh_scene(3, 32, 40, 3)
+    for view in range(3):  # the mesh scene's GT depth, bit for bit
+        written = mvs_io.read_pfm(root / "scan3" / "depth_gt" / f"{view:08d}.pfm")[0]
+        np.testing.assert_array_equal(written, np.where(scene.masks[view], scene.depths[view], 0))
+    with pytest.raises(ValueError, match="renderer must be one of"):
+        demo.make_demo_scene(tmp_path / "x", renderer="raytracer")

@@ -111,6 +111,10 @@ def build_parser(preset: str = DEFAULT_PRESET) -> argparse.ArgumentParser:
     p.add_argument("--demo-size", default="128x160", metavar="HxW",
                    help="--demo: the generated scene's image size (default 128x160; the shipped "
                         "weights hold up to 512x640, see docs/training.md, \"Image size\")")
+    p.add_argument("--demo-renderer", default="analytic", choices=("analytic", "mesh"),
+                   help="--demo: the training stream's kind of scene (default) or one of the "
+                        "second, independent renderer (meshes, shadows, highlights; "
+                        "ctmvs_jax.data.mesh_scenes), which no training run sees")
     add_cache_arguments(p)
     return p
 
@@ -241,14 +245,15 @@ def evaluate(args, config: Config) -> dict:
 
 def run_demo(out_dir: Path, checkpoint: Path | None = None, overrides: list[str] | None = None,
              progress: bool = True, compare_untrained: bool = True,
-             overwrite: bool = False, size: str = "128x160") -> dict:
+             overwrite: bool = False, size: str = "128x160", renderer: str = "analytic") -> dict:
     """Hook for ``--demo`` (:func:`ctmvs_jax.demo.run_demo`): a generated scene evaluated with
     the shipped checkpoint (or ``checkpoint``), and with the same network untrained."""
     from ctmvs_jax.demo import run_demo as demo
 
     height, width = parse_height_width(size, "--demo-size")
     return demo(out_dir, checkpoint, overrides, compare_untrained=compare_untrained,
-                progress=progress, overwrite=overwrite, height=height, width=width)
+                progress=progress, overwrite=overwrite, height=height, width=width,
+                renderer=renderer)
 
 
 def report(summary: dict) -> None:
@@ -289,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
                                list(args.legacy_overrides) + list(args.overrides),
                                progress=not args.no_progress,
                                compare_untrained=not args.no_compare, overwrite=args.overwrite,
-                               size=args.demo_size)
+                               size=args.demo_size, renderer=args.demo_renderer)
         else:
             summary = evaluate(args, build_config(args))
     except (OSError, ImportError, ValueError) as err:  # OSError: unwritable --out, disk full
