@@ -10,8 +10,8 @@ as real surfaces are not), and integrates each pixel over an ``s x s`` grid of s
 ``s``). Scenes rendered this way (:mod:`ctmvs_jax.data.mesh_scenes`) test whether a network
 trained on the analytic renderer does multi-view stereo or has learned that renderer.
 
-Conventions (as :mod:`ctmvs_jax.data.render`): pixel ``(u, v)`` has its centre at integer
-coordinates, cameras are OpenCV pinholes (world-to-camera ``[4, 4]``, intrinsic ``[3, 3]``),
+Conventions (as :mod:`ctmvs_jax.data.render`, whose ``supersampled_intrinsic`` it shares, and
+:func:`ctmvs_jax.data.cameras.project`): pixel ``(u, v)`` has its centre at integer coordinates, cameras are OpenCV pinholes (world-to-camera ``[4, 4]``, intrinsic ``[3, 3]``),
 depth is camera z in mm, 0 where no surface.
 """
 
@@ -21,10 +21,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import cameras as cam
+from .render import supersampled_intrinsic
+
 CANDIDATES_PER_CHUNK = 1 << 22  # (pixel, triangle) pairs tested at once: ~0.3 GB of temporaries
 NEAR = 1.0  # mm: triangles with a corner closer to the camera than this are not drawn
 
-__all__ = ["Mesh", "Lighting", "ShadowMap", "rasterize", "render_mesh_view", "camera_frame_vertices"]
+__all__ = ["Mesh", "Lighting", "ShadowMap", "rasterize", "render_mesh_view"]
 
 
 @dataclass(frozen=True)
@@ -65,12 +68,6 @@ class Lighting:
     sky: np.ndarray  # [3] ambient from above (+z)
     ground: np.ndarray  # [3] ambient from below
     background: np.ndarray  # [3] where no surface is hit
-
-
-def camera_frame_vertices(vertices: np.ndarray, extrinsic: np.ndarray) -> np.ndarray:
-    """World ``[V, 3]`` -> camera frame ``[V, 3]`` of a world-to-camera ``[4, 4]``."""
-    ext = np.asarray(extrinsic, np.float64)
-    return vertices @ ext[:3, :3].T + ext[:3, 3]
 
 
 def rasterize(points: np.ndarray, depth: np.ndarray, faces: np.ndarray, height: int, width: int,
@@ -143,12 +140,10 @@ def rasterize(points: np.ndarray, depth: np.ndarray, faces: np.ndarray, height: 
 
 
 def _project(mesh: Mesh, intrinsic: np.ndarray, extrinsic: np.ndarray):
-    cam = camera_frame_vertices(mesh.vertices, extrinsic)
-    z = cam[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uvw = cam @ np.asarray(intrinsic, np.float64).T
-        pix = uvw[:, :2] / np.where(np.abs(z) > 1e-12, z, 1e-12)[:, None]
-    return pix, z
+    """Vertex pixels ``[V, 2]`` and camera depths ``[V]`` (vertices behind the camera or on its
+    plane get inf / NaN pixels: :func:`rasterize` drops their faces by depth)."""
+    u, v, z = cam.project(mesh.vertices, intrinsic, extrinsic)
+    return np.stack([u, v], axis=1), z
 
 
 def _light_basis(direction: np.ndarray) -> np.ndarray:
@@ -182,11 +177,12 @@ class ShadowMap:
         depth = -proj[:, 2]
         cos = np.clip(np.abs(normals @ self.basis[2]), 0.05, 1.0)
         bias = self.texel * (1.5 + 2.0 * np.sqrt(1.0 - cos ** 2) / cos)  # slope-scaled
+        texel = np.round(pix).astype(np.int64)
         lit = np.zeros(len(points))
         for dy in (-1, 0, 1):
             for dx in (-1, 0, 1):
-                x = np.clip(np.round(pix[:, 0]).astype(np.int64) + dx, 0, self.resolution - 1)
-                y = np.clip(np.round(pix[:, 1]).astype(np.int64) + dy, 0, self.resolution - 1)
+                x = np.clip(texel[:, 0] + dx, 0, self.resolution - 1)
+                y = np.clip(texel[:, 1] + dy, 0, self.resolution - 1)
                 lit += depth <= self.depth[y, x] + bias
         return lit / 9.0
 
@@ -244,9 +240,7 @@ def render_mesh_view(mesh: Mesh, textures: np.ndarray, lighting: Lighting, intri
         raise ValueError(f"render_mesh_view: supersample must be >= 1, got {supersample}")
     pix, z = _project(mesh, intrinsic, extrinsic)
     _, _, centre_depth = rasterize(pix, z, mesh.faces, height, width)
-    fine = np.array([[supersample, 0.0, (supersample - 1) / 2.0],
-                     [0.0, supersample, (supersample - 1) / 2.0], [0.0, 0.0, 1.0]])
-    fine_pix, _ = _project(mesh, fine @ np.asarray(intrinsic, np.float64), extrinsic)
+    fine_pix, _ = _project(mesh, supersampled_intrinsic(intrinsic, supersample), extrinsic)
     fh, fw = height * supersample, width * supersample
     face, weights, _ = rasterize(fine_pix, z, mesh.faces, fh, fw)
     face, weights = face.reshape(-1), weights.reshape(-1, 3)
@@ -255,9 +249,7 @@ def render_mesh_view(mesh: Mesh, textures: np.ndarray, lighting: Lighting, intri
     points = np.einsum("nk,nkc->nc", w, mesh.vertices[mesh.faces[f]])
     normals = np.einsum("nk,nkc->nc", w, mesh.corner_normals[f])
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-    ext = np.asarray(extrinsic, np.float64)
-    eye = -ext[:3, :3].T @ ext[:3, 3]
-    view = eye - points
+    view = cam.camera_centers(extrinsic) - points
     view /= np.linalg.norm(view, axis=1, keepdims=True)
     normals *= np.where((normals * view).sum(1) < 0, -1.0, 1.0)[:, None]  # face the camera
     material = mesh.material[f]
