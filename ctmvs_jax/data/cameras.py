@@ -16,9 +16,22 @@ import numpy as np
 THETA0, SIGMA1, SIGMA2 = 5.0, 1.0, 10.0
 
 __all__ = [
-    "look_at", "dtu_like_ring", "camera_centers", "pixel_grid", "backproject", "project",
+    "axis_rotation", "look_at", "dtu_like_ring", "camera_centers", "pixel_grid", "backproject", "project",
     "reproject_depth", "warp_image", "view_selection_scores", "select_views", "point_visibility",
 ]
+
+
+def axis_rotation(axis: int, angle: float) -> np.ndarray:
+    """The ``[3, 3]`` rotation by ``angle`` (radians, right-handed) about world axis ``axis``
+    (0 = x, 1 = y, 2 = z)."""
+    c, s = np.cos(angle), np.sin(angle)
+    if axis == 0:
+        return np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
+    if axis == 1:
+        return np.array([[c, 0, s], [0, 1.0, 0], [-s, 0, c]])
+    if axis == 2:
+        return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    raise ValueError(f"axis_rotation: axis must be 0, 1 or 2, got {axis}")
 
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:

@@ -29,6 +29,7 @@ from . import cameras as cam
 from .mesh_render import Lighting, Mesh, ShadowMap, render_mesh_view
 from .scene import DTU_DEPTH_INTERVAL, DTU_DEPTH_MIN, DTU_NUM_DEPTH, Scene
 from .synthetic import ground_truth
+from .textures import square_resize
 
 TEXTURE_SIZE = 256
 # scikit-image sample images the training atlas (textures.py) does not use.
@@ -37,13 +38,6 @@ SUPERSAMPLE = 4  # samples per pixel side (the training renderer: 3, centred)
 CREASE_DEGREES = 35.0  # edges sharper than this are shaded flat (boxes, caps), others smooth
 
 __all__ = ["make_mesh_scene", "mesh_textures", "scene_mesh", "main", "PHOTOS"]
-
-
-def _square(image: np.ndarray) -> np.ndarray:
-    h, w = image.shape[:2]
-    s = min(h, w)
-    crop = image[(h - s) // 2:(h - s) // 2 + s, (w - s) // 2:(w - s) // 2 + s]
-    return cv2.resize(crop, (TEXTURE_SIZE, TEXTURE_SIZE), interpolation=cv2.INTER_AREA)
 
 
 def _pink_noise(rng) -> np.ndarray:
@@ -102,7 +96,7 @@ def mesh_textures() -> np.ndarray:
     for name in PHOTOS:
         image = np.asarray(getattr(skdata, name)())
         image = image[..., :3] if image.ndim == 3 else np.repeat(image[..., None], 3, axis=2)
-        out.append(_square(image).astype(np.float32) / 255.0)
+        out.append(square_resize(image, TEXTURE_SIZE).astype(np.float32) / 255.0)
     rng = np.random.default_rng(20261225)
     for k in range(2):
         out.append(np.repeat(_pink_noise(rng)[..., None], 3, 2) * rng.uniform(0.5, 1.0, 3))
@@ -113,9 +107,14 @@ def mesh_textures() -> np.ndarray:
 
 
 def _rotation(yaw: float, tilt: float = 0.0) -> np.ndarray:
-    cz, sz, cx, sx = np.cos(yaw), np.sin(yaw), np.cos(tilt), np.sin(tilt)
-    return np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1.0]]) @ np.array(
-        [[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    """Tilted about x, then turned about z (yaw)."""
+    return cam.axis_rotation(2, yaw) @ cam.axis_rotation(0, tilt)
+
+
+def _homogeneous(rotation: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = rotation
+    return out
 
 
 def _object(rng):
@@ -149,8 +148,7 @@ def _object(rng):
         mesh = trimesh.creation.cylinder(radius=size * rng.uniform(0.4, 0.9),
                                          height=size * rng.uniform(0.5, 3), sections=48)
         tilt = rng.choice([0.0, np.pi / 2])
-    mesh.apply_transform(np.block([[_rotation(rng.uniform(0, 2 * np.pi), tilt), np.zeros((3, 1))],
-                                   [np.zeros((1, 3)), np.ones((1, 1))]]))
+    mesh.apply_transform(_homogeneous(_rotation(rng.uniform(0, 2 * np.pi), tilt)))
     return mesh
 
 
@@ -173,8 +171,7 @@ def scene_mesh(seed: int, num_textures: int) -> Mesh:
     floor = _grid(1.0, 1.0)
     radius = rng.uniform(200, 240)
     floor.vertices[:, :2] *= radius  # a square floor of the rig's reach, turned
-    floor.apply_transform(np.block([[_rotation(rng.uniform(0, np.pi / 2)), np.zeros((3, 1))],
-                                    [np.zeros((1, 3)), np.ones((1, 1))]]))
+    floor.apply_transform(_homogeneous(_rotation(rng.uniform(0, np.pi / 2))))
     parts.append((floor, True))
     if rng.random() < 0.4:  # a wall behind the objects, facing the rig (-y)
         wall = _grid(220.0, 120.0)
@@ -236,9 +233,7 @@ def _rig(rng, num_views: int, height: int, width: int, shared: np.ndarray | None
                                                 np.sin(e)])
             ext = cam.look_at(eye, target)
             roll = np.radians(rng.uniform(-4, 4))
-            spin = np.eye(4)
-            spin[:2, :2] = [[np.cos(roll), -np.sin(roll)], [np.sin(roll), np.cos(roll)]]
-            extrinsics.append(spin @ ext)
+            extrinsics.append(_homogeneous(cam.axis_rotation(2, roll)) @ ext)
             own = _intrinsic(rng, height, width)  # drawn either way: the same poses in both modes
             intrinsics.append(own if shared is None else shared)
     return np.asarray(intrinsics, np.float32), np.asarray(extrinsics, np.float32)

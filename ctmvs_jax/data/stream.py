@@ -56,16 +56,6 @@ def stream_seed(split: str, index: int, base_seed: int = 0) -> int:
     return int(base_seed * SEED_STRIDE + index) % (1 << 62)
 
 
-def _rotation(axis: int, angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    i, j = [(1, 2), (0, 2), (0, 1)][axis]
-    r = np.eye(3)
-    r[i, i], r[i, j], r[j, i], r[j, j] = c, -s, s, c
-    if axis == 1:
-        r = r.T
-    return r
-
-
 def random_primitives(rng: np.random.Generator, num_textures: int) -> Primitives:
     """A random scene: ground slab, 3-9 objects, sometimes a backdrop wall (world z up, mm)."""
     rows: list[dict] = []
@@ -80,18 +70,18 @@ def random_primitives(rng: np.random.Generator, num_textures: int) -> Primitives
     if rng.random() < 0.5:  # round table
         add(CYLINDER, (0, 0, -6), np.eye(3), (ground, ground * rng.uniform(0.8, 1.0), 6))
     else:  # rectangular slab / floor
-        add(BOX, (0, 0, -6), _rotation(2, rng.uniform(0, np.pi)), (ground, ground, 6))
+        add(BOX, (0, 0, -6), cam.axis_rotation(2, rng.uniform(0, np.pi)), (ground, ground, 6))
     if rng.random() < 0.4:  # backdrop wall behind the objects (seen from the -y side)
         add(BOX, (rng.uniform(-60, 60), rng.uniform(120, 220), rng.uniform(60, 160)),
-            _rotation(2, rng.uniform(-0.5, 0.5)), (rng.uniform(150, 300), 5, rng.uniform(70, 170)))
+            cam.axis_rotation(2, rng.uniform(-0.5, 0.5)), (rng.uniform(150, 300), 5, rng.uniform(70, 170)))
     placed: list[tuple[np.ndarray, float]] = []
     for _ in range(rng.integers(3, 10)):
         kind = rng.choice([ELLIPSOID, BOX, CYLINDER, BOX, CYLINDER])
         scale = rng.uniform(0.6, 1.6)
-        yaw = _rotation(2, rng.uniform(0, 2 * np.pi))
+        yaw = cam.axis_rotation(2, rng.uniform(0, 2 * np.pi))
         if kind == ELLIPSOID:
             size = scale * rng.uniform(15, 55, 3)
-            rot, z, foot = yaw @ _rotation(0, rng.uniform(-0.4, 0.4)), size[2] * 0.9, max(size[:2])
+            rot, z, foot = yaw @ cam.axis_rotation(0, rng.uniform(-0.4, 0.4)), size[2] * 0.9, max(size[:2])
         elif kind == BOX:
             size = scale * rng.uniform(10, 50, 3)
             if rng.random() < 0.3:  # a thin card
@@ -102,9 +92,9 @@ def random_primitives(rng: np.random.Generator, num_textures: int) -> Primitives
             h = scale * rng.uniform(20, 70)
             size = np.array([r, r * rng.uniform(0.7, 1.0), h])
             if rng.random() < 0.35:  # lying
-                rot, z, foot = yaw @ _rotation(1, np.pi / 2), r, h
+                rot, z, foot = yaw @ cam.axis_rotation(1, np.pi / 2), r, h
             else:
-                rot, z, foot = yaw @ _rotation(0, rng.uniform(-0.3, 0.3)), h * 0.98, r
+                rot, z, foot = yaw @ cam.axis_rotation(0, rng.uniform(-0.3, 0.3)), h * 0.98, r
         for _ in range(50):
             rad, ang = 0.75 * ground * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
             xy = np.array([rad * np.cos(ang), rad * np.sin(ang)])
@@ -165,7 +155,7 @@ def random_rig(rng: np.random.Generator, num_views: int, height: int, width: int
         a, e = np.radians(az), np.radians(el)
         eye = target + dist * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
         ext = cam.look_at(eye, target + rng.normal(0, 8, 3))
-        roll = _rotation(2, np.radians(rng.uniform(-6, 6)))
+        roll = cam.axis_rotation(2, np.radians(rng.uniform(-6, 6)))
         ext[:3, :4] = roll @ ext[:3, :4]
         k = np.array([[focal, 0, width / 2 + rng.uniform(-0.15, 0.15) * width],
                       [0, focal, height / 2 + rng.uniform(-0.15, 0.15) * height], [0, 0, 1]])

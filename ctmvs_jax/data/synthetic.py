@@ -49,21 +49,6 @@ __all__ = ["Scene", "generate_scene", "ground_truth", "generate_scenes", "make_p
 # Scene composition
 # ----------------------------------------------------------------------------------------------
 
-def _rot_z(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
-
-
-def _rot_x(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
-
-
-def _rot_y(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, 0, s], [0, 1.0, 0], [-s, 0, c]])
-
-
 def _object_specs(rng: np.random.Generator) -> list[dict]:
     """The table plus 4-7 objects, as ``{kind, center, rot (local-to-world), size, tile}`` dicts."""
     specs = [{"kind": CYLINDER, "center": np.array([0.0, 0.0, -6.0]), "rot": np.eye(3),
@@ -72,25 +57,25 @@ def _object_specs(rng: np.random.Generator) -> list[dict]:
     # Each builder returns (kind, local-to-world rotation, size, centre height, footprint radius).
     def ellipsoid():
         a, b, c = rng.uniform(28, 55), rng.uniform(25, 50), rng.uniform(22, 55)
-        rot = _rot_z(rng.uniform(0, np.pi)) @ _rot_x(rng.uniform(-0.2, 0.2))
+        rot = cam.axis_rotation(2, rng.uniform(0, np.pi)) @ cam.axis_rotation(0, rng.uniform(-0.2, 0.2))
         return ELLIPSOID, rot, np.array([a, b, c]), c * 0.95, max(a, b)
 
     def box():
         a, b, c = rng.uniform(20, 50), rng.uniform(20, 50), rng.uniform(18, 55)
-        return BOX, _rot_z(rng.uniform(0, np.pi)), np.array([a, b, c]), c, np.hypot(a, b)
+        return BOX, cam.axis_rotation(2, rng.uniform(0, np.pi)), np.array([a, b, c]), c, np.hypot(a, b)
 
     def card():  # thin planar object standing upright
         a, c = rng.uniform(35, 60), rng.uniform(40, 75)
-        return BOX, _rot_z(rng.uniform(-0.6, 0.6)), np.array([a, rng.uniform(1.5, 3.0), c]), c, a
+        return BOX, cam.axis_rotation(2, rng.uniform(-0.6, 0.6)), np.array([a, rng.uniform(1.5, 3.0), c]), c, a
 
     def rod():  # thin cylinder, upright or slightly tilted
         r, h = rng.uniform(3.0, 6.0), rng.uniform(55, 95)
-        rot = _rot_z(rng.uniform(0, 2 * np.pi)) @ _rot_x(rng.uniform(-0.25, 0.25))
+        rot = cam.axis_rotation(2, rng.uniform(0, 2 * np.pi)) @ cam.axis_rotation(0, rng.uniform(-0.25, 0.25))
         return CYLINDER, rot, np.array([r, r, h]), h * 0.98, 12.0
 
     def lying_cylinder():
         r, h = rng.uniform(18, 35), rng.uniform(35, 70)
-        rot = _rot_z(rng.uniform(0, np.pi)) @ _rot_y(np.pi / 2)
+        rot = cam.axis_rotation(2, rng.uniform(0, np.pi)) @ cam.axis_rotation(1, np.pi / 2)
         return CYLINDER, rot, np.array([r, r * rng.uniform(0.8, 1.0), h]), r, h
 
     def standing_cylinder():

@@ -19,10 +19,11 @@ SKIMAGE_COLOR = ("astronaut", "coffee", "chelsea", "rocket", "hubble_deep_field"
 SKIMAGE_GREY = ("brick", "gravel", "grass", "camera", "moon")
 NUM_PROCEDURAL = 5
 
-__all__ = ["texture_atlas", "texture_names"]
+__all__ = ["texture_atlas", "texture_names", "square_resize"]
 
 
-def _square(image: np.ndarray, size: int) -> np.ndarray:
+def square_resize(image: np.ndarray, size: int) -> np.ndarray:
+    """The centred square crop of ``image [H, W, ...]``, resized (area filter) to ``size x size``."""
     h, w = image.shape[:2]
     s = min(h, w)
     y, x = (h - s) // 2, (w - s) // 2
@@ -39,16 +40,16 @@ def _photographs(size: int) -> list[tuple[str, np.ndarray]]:
     photos = []
     for name in SKIMAGE_COLOR:
         img = np.asarray(getattr(skdata, name)())[..., :3]
-        photos.append((name, _square(img, size).astype(np.float32) / 255.0))
+        photos.append((name, square_resize(img, size).astype(np.float32) / 255.0))
     for name in SKIMAGE_GREY:
         img = np.asarray(getattr(skdata, name)()).astype(np.float32) / 255.0
-        photos.append((name, np.repeat(_square(img, size)[..., None], 3, axis=2)))
+        photos.append((name, np.repeat(square_resize(img, size)[..., None], 3, axis=2)))
     try:
         from matplotlib import cbook
         with cbook.get_sample_data("grace_hopper.jpg") as f:
             data = np.frombuffer(f.read(), np.uint8)
         img = cv2.cvtColor(cv2.imdecode(data, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-        photos.append(("grace_hopper", _square(img, size).astype(np.float32) / 255.0))
+        photos.append(("grace_hopper", square_resize(img, size).astype(np.float32) / 255.0))
     except Exception:  # noqa: BLE001 - matplotlib's sample data is optional
         pass
     return photos
