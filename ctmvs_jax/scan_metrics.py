@@ -26,7 +26,6 @@ import numpy as np
 from ctmvs_jax import scene_outputs as so
 from ctmvs_jax.atomic import write_json
 from ctmvs_jax.config import Config
-from ctmvs_jax.data import io as mvs_io
 
 logger = logging.getLogger(__name__)
 
@@ -111,14 +110,12 @@ def cloud_metrics(kind: str, scan: str, ply_path: Path, data_root: Path, gt_root
 def _camera_centres(scan_dir: Path) -> np.ndarray | None:
     """Centres ``[V, 3]`` of the written cams (``cams/{vid:08}_cam.txt``, world-to-camera) of
     the views with depth maps, in view-id order; None if there are none."""
-    views = so.written_views(scan_dir)
+    views, extrinsics = so.written_extrinsics(scan_dir)
     if not views:
         return None
     from ctmvs_jax.data.cameras import camera_centers
 
-    return camera_centers(np.stack([
-        mvs_io.read_cam(scan_dir / "cams" / f"{view:08d}_cam.txt", require_sweep=False).extrinsic
-        for view in views]))
+    return camera_centers(extrinsics)
 
 
 def histograms_path(out_dir: Path, scan: str) -> Path:

@@ -46,7 +46,7 @@ __all__ = [
     "GT_DEPTH_DIRS", "MANIFEST_NAME", "MANIFEST_VERSION", "OutputsError", "write_pfm_atomic",
     "write_cam_atomic", "write_image_atomic", "gt_depth_path", "read_gt_depth",
     "reference_camera", "write_view", "written_views", "SceneOutputs", "load_scene_outputs",
-    "camera_poses", "write_tnt_log",
+    "written_extrinsics", "camera_poses", "write_tnt_log",
     "config_digest", "scan_is_used", "staging_dir", "commit_scan", "write_manifest",
     "read_manifest", "verify_scan",
 ]
@@ -246,17 +246,23 @@ def load_scene_outputs(scan_dir: str | os.PathLike) -> SceneOutputs:
     return SceneOutputs(views, depths, confidences, images, intrinsics, extrinsics)
 
 
+def written_extrinsics(scan_dir: str | os.PathLike) -> tuple[list[int], np.ndarray]:
+    """The written views (:func:`written_views`) and their world-to-camera extrinsics
+    ``[V, 4, 4]`` (float64, view-id order) from ``cams/{vid:08}_cam.txt``; ``V`` may be 0."""
+    scan_dir = Path(scan_dir)
+    views = written_views(scan_dir)
+    extrinsics = [mvs_io.read_cam(scan_dir / "cams" / f"{v:08d}_cam.txt",
+                                  require_sweep=False).extrinsic for v in views]
+    return views, np.asarray(extrinsics, np.float64).reshape(len(views), 4, 4)
+
+
 def camera_poses(scan_dir: str | os.PathLike) -> tuple[list[int], np.ndarray]:
     """The written views and their camera-to-world poses ``[V, 4, 4]`` (float64, view-id order):
     the inverse of each ``cams/{vid:08}_cam.txt`` world-to-camera extrinsic."""
-    scan_dir = Path(scan_dir)
-    views = written_views(scan_dir)
+    views, extrinsics = written_extrinsics(scan_dir)
     if not views:
-        raise FileNotFoundError(f"no written views: expected {scan_dir.resolve()}/depth_est/"
-                                f"<view:08>.pfm (run inference first)")
-    extrinsics = np.stack([
-        mvs_io.read_cam(scan_dir / "cams" / f"{v:08d}_cam.txt", require_sweep=False).extrinsic
-        for v in views]).astype(np.float64)
+        raise FileNotFoundError(f"no written views: expected {Path(scan_dir).resolve()}/"
+                                f"depth_est/<view:08>.pfm (run inference first)")
     return views, np.linalg.inv(extrinsics)
 
 
