@@ -11,7 +11,7 @@ demo's, 1), evaluated as ``eval.py --demo`` does (the synthetic preset, normal f
 
 (``docs/training.md``'s "Evaluated with 5 views per depth map" table.) ``--renderer mesh``
 makes the scenes with the second, independent renderer instead
-(``ctmvs_jax.data.mesh_scenes.make_mesh_scene``; ``docs/training.md``'s "Scenes of another
+(``ctmvs_jax.demo.make_demo_scene(renderer="mesh")``; ``docs/training.md``'s "Scenes of another
 renderer"), in folders named ``mesh_seed{S}_{size}``. ``--set
 section.field=value`` overrides the demo config for both clouds, e.g. ``--set
 fusion.thres_view=4``: the GT-depth cloud goes through the same fusion, so the ratio compares
@@ -54,7 +54,6 @@ def main(argv=None) -> int:
     from ctmvs_jax import demo, weights
     from ctmvs_jax.cli.common import parse_height_width
     from ctmvs_jax.config import get_preset
-    from ctmvs_jax.data.mesh_scenes import make_mesh_scene
     from ctmvs_jax.evaluation import run_evaluation
     from ctmvs_jax.overrides import apply_overrides
     from ctmvs_jax.predictor import Predictor
@@ -69,10 +68,9 @@ def main(argv=None) -> int:
     for seed in (int(s) for s in args.seeds.split(",")):
         scene_dir = args.out / f"{'mesh_' if args.renderer == 'mesh' else ''}seed{seed}_{args.size}"
         root, scan = scene_dir / "data", f"scan{seed}"
-        if not (root / scan).is_dir() and args.renderer == "mesh":
-            demo.write_eval_scene(root, make_mesh_scene(seed, height=height, width=width))
-        elif not (root / scan).is_dir():
-            demo.make_demo_scene(root, seed=seed, height=height, width=width)
+        if not (root / scan).is_dir():
+            demo.make_demo_scene(root, seed=seed, height=height, width=width,
+                                 renderer=args.renderer)
         fusion = demo.demo_config(root, height, width, args.overrides).fusion
         suffix = "".join(f"_{o}" for o in args.overrides)  # one output folder per setting
         gt = demo.gt_depth_cloud(root, scan, fusion, scene_dir / f"gt_depth{suffix}")

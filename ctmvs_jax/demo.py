@@ -79,12 +79,6 @@ def make_demo_scene(root: str | os.PathLike, seed: int = DEMO_SEED, height: int 
     else:
         raise ValueError(f"make_demo_scene: renderer must be one of {', '.join(DEMO_RENDERERS)}, "
                          f"got {renderer!r}")
-    return write_eval_scene(root, scene)
-
-
-def write_eval_scene(root: str | os.PathLike, scene) -> Path:
-    """Write a rendered :class:`~ctmvs_jax.data.scene.Scene` (of either renderer) as
-    :func:`make_demo_scene` does: the DTU-eval layout plus ``{scan}/depth_gt``. Returns ``root``."""
     from ctmvs_jax.data.layouts import write_dtu_eval_layout
 
     return write_dtu_eval_layout(Path(root), [scene], depth_gt=True)

@@ -159,7 +159,7 @@ def test_the_shipped_checkpoint_does_multi_view_stereo_on_the_other_renderer(tmp
     from ctmvs_jax.evaluation import run_evaluation
     from ctmvs_jax.predictor import Predictor
 
-    root = demo.write_eval_scene(tmp_path / "data", mesh_scenes.make_mesh_scene(11, 128, 160))
+    root = demo.make_demo_scene(tmp_path / "data", seed=11, height=128, width=160, renderer="mesh")
     config = demo.demo_config(root, 128, 160)
     model = get_preset("synthetic").model
     predictor = Predictor(weights.read_weights(demo.demo_checkpoint(), model).variables, model)
