@@ -48,6 +48,7 @@ from ctmvs_jax.cli.common import (add_cache_arguments, add_set_argument, apply_c
                                   config_epilog, parse_height_width, peek_preset, report_error)
 from ctmvs_jax.config import (EVAL_PRESETS, METHODS, Config, evaluation_config, fusion_preset,
                               get_preset)
+from ctmvs_jax.demo import DEMO_RENDERERS
 from ctmvs_jax.overrides import apply_overrides
 
 PROG = "eval.py"
@@ -111,7 +112,7 @@ def build_parser(preset: str = DEFAULT_PRESET) -> argparse.ArgumentParser:
     p.add_argument("--demo-size", default="128x160", metavar="HxW",
                    help="--demo: the generated scene's image size (default 128x160; the shipped "
                         "weights hold up to 512x640, see docs/training.md, \"Image size\")")
-    p.add_argument("--demo-renderer", default="analytic", choices=("analytic", "mesh"),
+    p.add_argument("--demo-renderer", default="analytic", choices=DEMO_RENDERERS,
                    help="--demo: the training stream's kind of scene (default) or one of the "
                         "second, independent renderer (meshes, shadows, highlights; "
                         "ctmvs_jax.data.mesh_scenes), which no training run sees")
