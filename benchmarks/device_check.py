@@ -18,7 +18,9 @@ One JSON object on stdout (progress lines on stderr)::
   loss, one device).
 - Each run is a fresh process, so ``peak_bytes_in_use`` (``device.memory_stats()``) is its own;
   ``xla_memory_gb`` is XLA's buffer assignment of the compiled program (arguments + outputs +
-  temporaries). Random weights (timing does not depend on them).
+  temporaries, less the outputs that alias the donated state). Random weights (timing does not
+  depend on them). ``benchmarks/gpu_aot.py`` compiles the same programs for a GPU that is not
+  there (XLA:GPU's memory and kernels, no timing).
 
 Runs are ordered by priority (the plain-XLA forms first: ``auto`` picks them on accelerators)
 and stop when ``--budget-s`` (default 450 s, to stay under 8 minutes on one H100) is spent; the
@@ -71,11 +73,62 @@ def _peak_gb():
 
 
 def _xla_memory_gb(compiled):
+    """XLA's buffer assignment of ``compiled`` in GB: arguments + outputs + temporaries, less the
+    outputs that alias donated arguments (the train step's new state reuses the old one's
+    buffers); ``None`` where the backend gives no analysis."""
     analysis = compiled.memory_analysis()
     if analysis is None:
         return None
     return round((analysis.argument_size_in_bytes + analysis.output_size_in_bytes
-                  + analysis.temp_size_in_bytes) / 1e9, 3)
+                  + analysis.temp_size_in_bytes - analysis.alias_size_in_bytes) / 1e9, 3)
+
+
+def build_program(spec: dict, sharding=None):
+    """``(jitted function, its arguments)`` of one device-check program: ``spec`` = kind
+    (``forward`` / ``train``), ops, views, height, width, batch, dtype.
+
+    The forward returns the depth maps; the train step (CE loss, the state donated) returns the
+    new state and its metrics. Random weights (timing and memory do not depend on them). With
+    ``sharding`` (a ``jax.sharding.Sharding``, e.g. of a compile-only device of
+    ``jax.experimental.topologies``) the arguments are ``jax.ShapeDtypeStruct``s placed there,
+    for compiling without the device (``benchmarks/gpu_aot.py``); otherwise arrays on the
+    default device.
+    """
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from bench_common import synthetic_inputs  # benchmarks/ is on sys.path
+    from ctmvs_jax.model import CTMVSNet
+    from ctmvs_jax.weights import random_variables
+
+    if sharding is None:
+        place = jax.device_put
+    else:
+        place = lambda tree: jax.tree.map(lambda x: jax.ShapeDtypeStruct(
+            np.shape(x), jnp.result_type(x), sharding=sharding), tree)
+    config = _config(spec["ops"], spec["dtype"])
+    model = CTMVSNet(config)
+    variables = random_variables(config)
+    inputs = synthetic_inputs(spec["views"], spec["height"], spec["width"])
+    if spec["kind"] == "forward":
+        fn = jax.jit(lambda v, i, p, d: model.apply(v, i, p, d)["depth"])
+        return fn, [place(variables), *place(inputs)]
+    from bench_compile import train_batch
+
+    from ctmvs_jax import train as T
+    from ctmvs_jax.config import LossConfig, OptimConfig
+
+    tx = T.make_optimizer(OptimConfig(), 100)
+    schedule = T.learning_rate_schedule(OptimConfig(), 100)
+    step = lambda s, b: T.train_step(s, b, model=model, tx=tx,
+                                     weights=T.loss_weights(LossConfig(fm_weight=0.0)),
+                                     schedule=schedule, axis_name=None)[:2]
+    make_state = lambda v: T.create_train_state(v, tx)
+    state = (make_state(place(variables)) if sharding is None
+             else place(jax.eval_shape(make_state, variables)))
+    return (jax.jit(step, donate_argnums=(0,)),
+            [state, place(train_batch(*inputs, batch_size=spec["batch"]))])
 
 
 def child_run(spec: dict) -> dict:
@@ -84,31 +137,7 @@ def child_run(spec: dict) -> dict:
     import jax
     import numpy as np
 
-    from bench_common import synthetic_inputs  # benchmarks/ is on sys.path
-    from ctmvs_jax.model import CTMVSNet
-    from ctmvs_jax.weights import random_variables
-
-    config = _config(spec["ops"], spec["dtype"])
-    model = CTMVSNet(config)
-    variables = jax.device_put(random_variables(config))
-    inputs = synthetic_inputs(spec["views"], spec["height"], spec["width"])
-    if spec["kind"] == "forward":
-        fn = jax.jit(lambda v, i, p, d: model.apply(v, i, p, d)["depth"])
-        args = [variables, *jax.device_put(inputs)]
-    else:
-        from bench_compile import train_batch
-
-        from ctmvs_jax import train as T
-        from ctmvs_jax.config import LossConfig, OptimConfig
-
-        tx = T.make_optimizer(OptimConfig(), 100)
-        schedule = T.learning_rate_schedule(OptimConfig(), 100)
-        step = lambda s, b: T.train_step(s, b, model=model, tx=tx,
-                                         weights=T.loss_weights(LossConfig(fm_weight=0.0)),
-                                         schedule=schedule, axis_name=None)[:2]
-        fn = jax.jit(step, donate_argnums=(0,))
-        args = [T.create_train_state(variables, tx),
-                jax.device_put(train_batch(*inputs, batch_size=spec["batch"]))]
+    fn, args = build_program(spec)
     start = time.perf_counter()
     compiled = fn.lower(*args).compile()
     compile_s = time.perf_counter() - start
@@ -189,14 +218,15 @@ def child_equality(spec: dict) -> dict:
     return result
 
 
-def spawn_child(spec: dict, timeout: float) -> dict:
-    """Run one ``spec`` (:func:`child_run` / :func:`child_equality`) in a fresh Python process,
-    stopped after ``timeout`` seconds: its last JSON line, or ``{"error": ...}`` with ``"out of
-    memory"``, ``"timed out after N s"`` or the tail of its stderr."""
+def spawn_child(spec: dict, timeout: float, script: str = __file__) -> dict:
+    """Run one ``spec`` (:func:`child_run` / :func:`child_equality`; ``script --child SPEC``) in
+    a fresh Python process, stopped after ``timeout`` seconds: its last JSON line, or
+    ``{"error": ...}`` with ``"out of memory"``, ``"timed out after N s"`` or the tail of its
+    stderr."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
         [HERE, os.path.dirname(HERE), os.environ.get("PYTHONPATH", "")])}
     try:
-        out = subprocess.run([sys.executable, __file__, "--child", json.dumps(spec)], env=env,
+        out = subprocess.run([sys.executable, script, "--child", json.dumps(spec)], env=env,
                              capture_output=True, text=True, timeout=timeout, check=False)
     except subprocess.TimeoutExpired:
         return {"error": f"timed out after {timeout:.0f} s"}
