@@ -369,7 +369,7 @@ def read_npz_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
     try:
         with np.load(path, allow_pickle=False) as data:
             return {k: data[k] for k in data.files}
-    except (ValueError, OSError, zipfile.BadZipFile) as err:
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as err:  # EOFError: an empty file
         raise WeightsError(f"{path.resolve()}: not a readable .npz of arrays "
                            f"({type(err).__name__}: {err})") from err
 

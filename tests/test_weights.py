@@ -238,6 +238,15 @@ def test_format_detection_and_unreadable_files(files, tmp_path):
         weights.load_variables(empty, SMALL)
 
 
+def test_an_empty_npz_is_a_weights_error_naming_it(tmp_path):
+    """A 0-byte .npz (an interrupted download or copy): np.load raises EOFError, which eval.py
+    showed as a traceback; it is a WeightsError naming the file, as other unreadable .npz."""
+    empty = tmp_path / "model.npz"
+    empty.write_bytes(b"")
+    with pytest.raises(weights.WeightsError, match=rf"{empty.name}: not a readable \.npz"):
+        weights.load_variables(empty, SMALL)
+
+
 # -- making variables -------------------------------------------------------------------------
 
 def test_random_variables_fit_the_model(small_variables):
