@@ -273,29 +273,34 @@ def ply_name_for(scan: str, dataset_kind: str) -> str:
     return f"{scan}.ply"
 
 
-def _prepare_outputs(out_dir: Path, dataset, scan_names: Sequence[str], kind: str, *,
-                     run_inference: bool, overwrite: bool) -> dict[str, dict]:
+def _prepare_outputs(out_dir: Path, dataset, scan_names: Sequence[str], *,
+                     run_inference: bool, overwrite: bool) -> tuple[dict[str, dict], list[str]]:
     """Refuse a used folder (new inference without ``overwrite``) or an incomplete / mixed set
-    (reuse), before any work. Returns the manifests of reused scans."""
+    (reuse), before any work. Returns the manifests of reused scans and the scans with
+    outputs of an earlier run that this run replaces (:func:`_clear_replaced`)."""
     if not run_inference:
         return {scan: so.verify_scan(out_dir / scan, scan_views(dataset, scan))
-                for scan in scan_names}
+                for scan in scan_names}, []
     used = [scan for scan in scan_names if so.scan_is_used(out_dir / scan)]
-    summary = out_dir / SUMMARY_NAME
-    if (used or summary.is_file()) and not overwrite:
+    if (used or (out_dir / SUMMARY_NAME).is_file()) and not overwrite:
         what = f"depth maps of {', '.join(used)}" if used else SUMMARY_NAME
         raise so.OutputsError(f"{out_dir.resolve()} already holds {what} from an earlier run; "
                               f"pass --overwrite to replace them, --skip-inference to reuse "
                               f"them, or choose another --out")
-    if overwrite:  # no stale claims while the new run is under way
-        summary.unlink(missing_ok=True)
-        scan_metrics.remove_metric_tables(out_dir, scan_metrics.METRIC_TABLES)
-        for scan in used:
-            ply_path = out_dir / ply_name_for(scan, kind)
-            for path in (ply_path, ply_path.with_suffix(".log"),
-                         scan_metrics.histograms_path(out_dir, scan)):
-                path.unlink(missing_ok=True)
-    return {}
+    return {}, used
+
+
+def _clear_replaced(out_dir: Path, used: Sequence[str], kind: str) -> None:
+    """With ``overwrite``, once the inputs are checked: the earlier run's summary, metric tables
+    and the clouds, logs and histograms of the ``used`` scans (no stale claims while the new run
+    is under way; a run refused by its input check leaves them as they were)."""
+    (out_dir / SUMMARY_NAME).unlink(missing_ok=True)
+    scan_metrics.remove_metric_tables(out_dir, scan_metrics.METRIC_TABLES)
+    for scan in used:
+        ply_path = out_dir / ply_name_for(scan, kind)
+        for path in (ply_path, ply_path.with_suffix(".log"),
+                     scan_metrics.histograms_path(out_dir, scan)):
+            path.unlink(missing_ok=True)
 
 
 def _common(values: list):
@@ -361,10 +366,12 @@ def run_evaluation(config: Config, out_dir: str | os.PathLike, *, variables: Map
     kind = config.data.dataset
     if run_fusion and fusion_config is None:
         raise ValueError("run_evaluation: fusion_config is required with run_fusion=True")
-    reused = _prepare_outputs(out_dir, dataset, scan_names, kind, run_inference=run_inference,
-                              overwrite=overwrite)
+    reused, replaced = _prepare_outputs(out_dir, dataset, scan_names,
+                                        run_inference=run_inference, overwrite=overwrite)
     if run_inference:  # every image, cam and pair file checked before anything compiles
         dataset.validate()
+        if overwrite:
+            _clear_replaced(out_dir, replaced, kind)
     digest = so.config_digest(config.model, config.data)
     if run_inference:
         provenance = {scan: {"weights": dict(weights or UNRECORDED_WEIGHTS),

@@ -367,6 +367,21 @@ def test_a_run_without_cloud_metrics_leaves_no_earlier_metric_tables(tnt_run):
     assert not (out / "metrics.json").exists()
 
 
+def test_overwrite_refused_by_the_input_check_keeps_the_earlier_results(tnt_run):
+    """``overwrite`` with an input that fails the check before compiling (here a truncated
+    image): nothing new is written, so the earlier cloud, camera log, metric tables and summary
+    stay (they were deleted before the check, leaving the scan folder without its cloud)."""
+    evaluate, gt_dir, out = tnt_run
+    evaluate()
+    kept = ["Family.ply", "Family.log", "metrics.json", "metrics.md", "eval_summary.json"]
+    before = {name: (out / name).read_bytes() for name in kept}
+    image = gt_dir / "images" / "00000002.jpg"
+    image.write_bytes(image.read_bytes()[:200])
+    with pytest.raises(mvs_io.MVSFormatError, match=re.escape(f"{image}: expected a complete")):
+        evaluate(overwrite=True)
+    assert {name: (out / name).read_bytes() for name in kept} == before
+
+
 def test_a_tnt_run_writes_the_camera_log_beside_the_cloud(tnt_run):
     """``{scene}.log`` beside ``{scene}.ply``: the written cams' camera-to-world poses in the
     toolbox's format, views in id order (the cameras of the input, T&T keeps extrinsics)."""
