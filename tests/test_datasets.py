@@ -4,6 +4,7 @@ errors of broken folders."""
 
 import dataclasses
 import logging
+import re
 import shutil
 
 import cv2
@@ -283,6 +284,22 @@ def test_eval_per_scan_interval_scale(data):
     np.testing.assert_allclose(np.diff(by_scan["scan12"]), 5.0, rtol=1e-4)
     with pytest.raises(KeyError, match="no entry for scan 'scan12'"):
         MVSEvalDataset(eval_config(data), interval_scale={"scan11": 1.0})[len(ds) - 1]
+
+
+def test_scan_names_from_shell_completion_and_paths(data, tmp_path):
+    """``--scans scan11/`` (tab completion) is the scan ``scan11`` (it named the outputs
+    ``scan11/.ply``, and no DTU metrics ran), a name given twice is one scan, and a path is
+    refused naming the data root; a scan list's lines alike."""
+    ds = MVSEvalDataset(eval_config(data), scans=["scan11/", "scan11"])
+    assert ds.scans == ["scan11"] and {m.scan for m in ds.metas} == {"scan11"} and len(ds) == V
+    listed = tmp_path / "list.txt"
+    listed.write_text("scan12//\n")
+    assert MVSEvalDataset(eval_config(data, test_list=str(listed))).scans == ["scan12"]
+    root = data["dtu_eval"].resolve()
+    for bad in (str(root / "scan11"), "../dtu_eval/scan11", "..", "/"):
+        with pytest.raises(ValueError, match=rf"scan name '{re.escape(bad)}': expected the name "
+                                             rf"of one folder under {re.escape(str(root))}"):
+            MVSEvalDataset(eval_config(data), scans=[bad])
 
 
 def test_eval_cameras_agree_with_the_scene_depth_at_every_stage(data):

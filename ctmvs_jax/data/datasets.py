@@ -88,7 +88,8 @@ class DTUTrainDataset(MVSDataset):
         self.height, self.width = config.height, config.width
         _check_multiple_of_32(self.height, self.width, "DTUTrainDataset")
         list_file = config.train_list if split == "train" else config.val_list
-        self.scans = list(scans) if scans is not None else self._scan_list(list_file, ("dtu", split))
+        self.scans = self._scan_names(scans if scans is not None
+                                       else self._scan_list(list_file, ("dtu", split)))
         light = config.train_light_idx
         lights = range(DTU_NUM_LIGHTS) if light < 0 else (light,)
         pairs = io.read_pair(self.root / "Cameras" / "pair.txt")
@@ -234,7 +235,7 @@ class MVSEvalDataset(MVSDataset):
         self.max_h = int(max_h if max_h is not None else config.max_h)
         self.max_w = int(max_w if max_w is not None else config.max_w)
         self.fix_res = fix_res
-        self.scans = list(scans) if scans is not None else self._default_scans()
+        self.scans = self._scan_names(scans if scans is not None else self._default_scans())
         for scan in self.scans:
             if not (self.root / scan).is_dir():
                 raise FileNotFoundError(f"{name}: scan {scan!r} is listed "
@@ -454,7 +455,8 @@ class BlendedMVSDataset(MVSDataset):
         _check_multiple_of_32(self.height, self.width, "BlendedMVSDataset")
         list_file = config.train_list if split == "train" else config.val_list
         default = self.root / ("training_list.txt" if split == "train" else "validation_list.txt")
-        self.scans = list(scans) if scans is not None else self._scan_list(list_file, None, default)
+        self.scans = self._scan_names(scans if scans is not None
+                                       else self._scan_list(list_file, None, default))
         for scan in self.scans:
             self._add_views(scan, io.read_pair(self.root / scan / "cams" / "pair.txt"))
         self._report()

@@ -8,6 +8,7 @@ The loaders themselves are in :mod:`ctmvs_jax.data.datasets`.
 from __future__ import annotations
 
 import logging
+import os
 from collections import Counter
 from pathlib import Path
 from typing import Callable, Literal, NamedTuple, Sequence
@@ -155,6 +156,20 @@ class MVSDataset:
         if empty:
             return f"all {empty} reference views have no source view in pair.txt"
         return "the scan list is empty or pair.txt lists no view"
+
+    def _scan_names(self, names: Sequence[str]) -> list[str]:
+        """``names`` as folder names under the root, each once: a trailing ``/`` dropped (shell
+        completion writes ``scan1/``, which named the outputs ``scan1/.ply``); ValueError for a
+        name that is no single folder name (a path, ``..``)."""
+        clean = []
+        for name in names:
+            stripped = str(name).rstrip("/" + os.sep)
+            if stripped in ("", ".", "..") or "/" in stripped or os.sep in stripped:
+                raise ValueError(f"{type(self).__name__}: scan name {str(name)!r}: expected the "
+                                 f"name of one folder under {self.root.resolve()} (e.g. "
+                                 f"'scan1'), not a path")
+            clean.append(stripped)
+        return list(dict.fromkeys(clean))
 
     def _camera(self, path: Path) -> Camera:
         cam = self._cams.get(path)
