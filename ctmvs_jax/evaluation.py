@@ -357,6 +357,10 @@ def run_evaluation(config: Config, out_dir: str | os.PathLike, *, variables: Map
     from ctmvs_jax import metrics
 
     config = evaluation_config(config)
+    if dtu_eval_root and not Path(dtu_eval_root).is_dir():  # else: no metrics, silently
+        raise FileNotFoundError(f"dtu_eval_root (--dtu-eval-root) not found: "
+                                f"{Path(dtu_eval_root).resolve()} (expected DTU's SampleSet "
+                                f"'MVS Data' folder: ObsMask/, Points/stl/)")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     dataset = build_eval_dataset(config.data, scans)

@@ -88,6 +88,10 @@ def cloud_metrics(kind: str, scan: str, ply_path: Path, data_root: Path, gt_root
             return "dtu_official", number, {"scan": scan}
         if (gt_root / "Points" / "stl" / f"stl{number:03d}_total.ply").is_file():
             return "dtu", number, evaluate_dtu_scan(ply_path, number, gt_root)
+        if gt_root != data_root:  # a GT folder was given: say why this scan has no metrics
+            logger.warning("%s: no cloud metrics: no GT for scan %d under %s (expected "
+                           "ObsMask/ObsMask%d_10.mat or Points/stl/stl%03d_total.ply)", scan,
+                           number, gt_root.resolve(), number, number)
         return None
     gt_path = data_root / scan / f"{scan}.ply"
     if kind == "tnt" and gt_path.is_file():

@@ -263,6 +263,26 @@ def test_overwrite_replaces_a_scan_whole_even_when_the_new_run_crashes(scene, fa
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
 
 
+def test_a_dtu_eval_root_that_is_missing_or_holds_no_gt_is_said(scene, fake_predictor, tmp_path,
+                                                                 caplog):
+    """``dtu_eval_root`` (``--dtu-eval-root``) mistyped: an error naming it before any work (it
+    gave a run without cloud metrics, silently); a folder without this scan's GT: a warning
+    naming the files looked for."""
+    out = tmp_path / "out"
+    missing = tmp_path / "SampleSet"
+    with pytest.raises(FileNotFoundError, match=re.escape(f"not found: {missing.resolve()}")):
+        _evaluate(scene, out, fake_predictor, None, dtu_eval_root=missing)
+    assert not out.exists()
+    missing.mkdir()
+    with caplog.at_level("WARNING", logger="ctmvs_jax.scan_metrics"):
+        summary = run_evaluation(scene, out, variables=None, predictor=fake_predictor,
+                                 scans=["scan1"], fusion_config=scene.fusion, previews=False,
+                                 progress=False, dtu_eval_root=missing)
+    assert "metrics" not in summary["per_scan"]["scan1"]
+    assert (f"scan1: no cloud metrics: no GT for scan 1 under {missing.resolve()} (expected "
+            f"ObsMask/ObsMask1_10.mat or Points/stl/stl001_total.ply)") in caplog.text
+
+
 def test_reuse_refuses_incomplete_or_mixed_sets_and_keeps_the_provenance(scene, fake_predictor,
                                                                          tmp_path):
     weights = {"checkpoint": None, "random_weights": True, "seed": 3}
