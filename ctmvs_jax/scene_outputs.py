@@ -388,6 +388,10 @@ def verify_scan(scan_dir: str | os.PathLike, expected_views: Sequence[int]) -> d
     scan_dir = Path(scan_dir)
     hint = "run inference again into a new --out, or with --overwrite"
     manifest = read_manifest(scan_dir)
+    if manifest is None and not written_views(scan_dir):
+        raise OutputsError(f"{scan_dir.resolve()}: no depth maps to reuse (an earlier run's "
+                           f"depth_est/ and {MANIFEST_NAME}); run inference first, without "
+                           f"--skip-inference")
     if manifest is None:
         raise OutputsError(f"{scan_dir.resolve()}: no {MANIFEST_NAME}, so nothing says which run "
                            f"wrote these depth maps; {hint}")

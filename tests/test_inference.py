@@ -306,6 +306,10 @@ def test_reuse_refuses_incomplete_or_mixed_sets_and_keeps_the_provenance(scene, 
     (scan_dir / so.MANIFEST_NAME).unlink()
     with pytest.raises(so.OutputsError, match="no manifest.json"):
         so.verify_scan(scan_dir, [0, 1])
+    # nothing there at all (--skip-inference into a new --out): said as such
+    with pytest.raises(so.OutputsError, match=r"scan9: no depth maps to reuse .*run inference "
+                                              r"first, without --skip-inference"):
+        so.verify_scan(tmp_path / "scan9", [0, 1])
     assert scan_views(build_eval_dataset(scene.data, ["scan1"]), "scan1") == list(range(VIEWS))
 
 
