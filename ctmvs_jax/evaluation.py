@@ -146,6 +146,7 @@ def infer_scene(predictor: Predictor, dataset, scan: str, out_dir: str | os.Path
         raise ValueError(f"infer_scene: the dataset has no reference views of scan {scan!r} "
                          f"(scans: {sorted({m.scan for m in dataset.metas})})")
     scan_dir = Path(out_dir) / scan
+    so.refuse_input_folder(scan_dir, Path(dataset.root) / scan)
     if so.scan_is_used(scan_dir) and not overwrite:
         raise so.OutputsError(f"{scan_dir.resolve()} already holds depth maps of an earlier run; "
                               f"pass --overwrite to replace them, or choose another --out")
@@ -278,6 +279,8 @@ def _prepare_outputs(out_dir: Path, dataset, scan_names: Sequence[str], *,
     """Refuse a used folder (new inference without ``overwrite``) or an incomplete / mixed set
     (reuse), before any work. Returns the manifests of reused scans and the scans with
     outputs of an earlier run that this run replaces (:func:`_clear_replaced`)."""
+    for scan in scan_names:
+        so.refuse_input_folder(out_dir / scan, Path(dataset.root) / scan)
     if not run_inference:
         return {scan: so.verify_scan(out_dir / scan, scan_views(dataset, scan))
                 for scan in scan_names}, []

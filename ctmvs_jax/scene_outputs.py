@@ -47,8 +47,8 @@ __all__ = [
     "write_cam_atomic", "write_image_atomic", "gt_depth_path", "read_gt_depth",
     "reference_camera", "write_view", "written_views", "SceneOutputs", "load_scene_outputs",
     "written_extrinsics", "camera_poses", "write_tnt_log",
-    "config_digest", "scan_is_used", "staging_dir", "commit_scan", "write_manifest",
-    "read_manifest", "verify_scan",
+    "config_digest", "scan_is_used", "refuse_input_folder", "staging_dir", "commit_scan",
+    "write_manifest", "read_manifest", "verify_scan",
 ]
 
 #: Folders under ``{root}/{scan}`` searched for GT depth maps ``{vid:08}.pfm``.
@@ -301,6 +301,17 @@ def scan_is_used(scan_dir: str | os.PathLike) -> bool:
     """Whether ``scan_dir`` holds outputs of some run (a manifest or any depth map)."""
     scan_dir = Path(scan_dir)
     return (scan_dir / MANIFEST_NAME).is_file() or bool(written_views(scan_dir))
+
+
+def refuse_input_folder(scan_dir: str | os.PathLike, input_dir: str | os.PathLike) -> None:
+    """:class:`OutputsError` when writing ``scan_dir`` (swapped in whole,
+    :func:`commit_scan`) would replace the scan's input folder ``input_dir`` or one holding it:
+    ``--out`` equal to ``--data`` deleted the input images, cams and ``pair.txt``."""
+    scan_dir, input_dir = Path(scan_dir).resolve(), Path(input_dir).resolve()
+    if input_dir == scan_dir or scan_dir in input_dir.parents:
+        raise OutputsError(f"{scan_dir}: the outputs of this scan would replace its input "
+                           f"folder {input_dir} (images, cams, pair.txt); choose an --out "
+                           f"outside the data's scan folders")
 
 
 def staging_dir(out_dir: str | os.PathLike, scan: str) -> Path:

@@ -9,6 +9,7 @@ import dataclasses
 import hashlib
 import json
 import re
+import shutil
 import textwrap
 
 import cv2
@@ -281,6 +282,27 @@ def test_a_dtu_eval_root_that_is_missing_or_holds_no_gt_is_said(scene, fake_pred
     assert "metrics" not in summary["per_scan"]["scan1"]
     assert (f"scan1: no cloud metrics: no GT for scan 1 under {missing.resolve()} (expected "
             f"ObsMask/ObsMask1_10.mat or Points/stl/stl001_total.ply)") in caplog.text
+
+
+def test_outputs_that_would_replace_the_input_scan_folder_are_refused(scene, fake_predictor,
+                                                                      tmp_path):
+    """``--out`` equal to ``--data`` made ``OUT/scan1`` the input folder: the swap-in of the
+    outputs deleted its images, cams and pair.txt. Refused before any work, the input kept."""
+    root = tmp_path / "data"
+    shutil.copytree(scene.data.root, root)
+    config = dataclasses.replace(scene, data=dataclasses.replace(scene.data, root=str(root)))
+    before = sorted(p.relative_to(root) for p in root.rglob("*"))
+    for out in (root, tmp_path / "data" / "."):
+        with pytest.raises(so.OutputsError, match=re.escape(
+                f"would replace its input folder {(root / 'scan1').resolve()}")):
+            _evaluate(config, out, fake_predictor, None)
+    with pytest.raises(so.OutputsError, match="would replace its input folder"):
+        infer_scene(fake_predictor, build_eval_dataset(config.data, ["scan1"]), "scan1", root,
+                    progress=False)
+    with pytest.raises(so.OutputsError, match="would replace its input folder"):
+        _evaluate(config, root, None, None, run_inference=False)
+    assert sorted(p.relative_to(root) for p in root.rglob("*")) == before
+    so.refuse_input_folder(root / "scan1" / "out" / "scan1", root / "scan1")  # inside: fine
 
 
 def test_reuse_refuses_incomplete_or_mixed_sets_and_keeps_the_provenance(scene, fake_predictor,
