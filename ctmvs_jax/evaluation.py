@@ -306,6 +306,16 @@ def _clear_replaced(out_dir: Path, used: Sequence[str], kind: str) -> None:
             path.unlink(missing_ok=True)
 
 
+def _check_gt_depths(dataset, scan_names: Sequence[str]) -> None:
+    """The header of every GT depth map the run reads (error previews, depth metrics) against
+    its file size, before anything compiles (a truncated one stopped the run after inference)."""
+    for scan in scan_names:
+        for view in scan_views(dataset, scan):
+            path = so.gt_depth_path(dataset.root, scan, view)
+            if path is not None:
+                mvs_io.pfm_shape(path, channels=1)
+
+
 def _common(values: list):
     """The one value all scans share, ``"mixed"``, or None for no scans."""
     distinct = {json.dumps(v, sort_keys=True, default=str) for v in values}
@@ -377,8 +387,10 @@ def run_evaluation(config: Config, out_dir: str | os.PathLike, *, variables: Map
                                         run_inference=run_inference, overwrite=overwrite)
     if run_inference:  # every image, cam and pair file checked before anything compiles
         dataset.validate()
-        if overwrite:
-            _clear_replaced(out_dir, replaced, kind)
+    if run_inference or run_metrics:  # and the GT depth maps read
+        _check_gt_depths(dataset, scan_names)
+    if run_inference and overwrite:
+        _clear_replaced(out_dir, replaced, kind)
     digest = so.config_digest(config.model, config.data)
     if run_inference:
         provenance = {scan: {"weights": dict(weights or UNRECORDED_WEIGHTS),

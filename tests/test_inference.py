@@ -305,6 +305,21 @@ def test_outputs_that_would_replace_the_input_scan_folder_are_refused(scene, fak
     so.refuse_input_folder(root / "scan1" / "out" / "scan1", root / "scan1")  # inside: fine
 
 
+def test_a_truncated_gt_depth_map_is_refused_before_any_inference(scene, fake_predictor,
+                                                                   tmp_path):
+    """GT depth maps (``depth_gt/``, read for the error previews and depth metrics) are checked
+    with the other inputs: a truncated one stopped the run only after inference."""
+    root = tmp_path / "data"
+    shutil.copytree(scene.data.root, root)
+    config = dataclasses.replace(scene, data=dataclasses.replace(scene.data, root=str(root)))
+    gt = root / "scan1" / "depth_gt" / "00000002.pfm"
+    gt.write_bytes(gt.read_bytes()[:-100])
+    counting = _CrashAfter(fake_predictor, 10 ** 6)
+    with pytest.raises(mvs_io.MVSFormatError, match=re.escape(f"{gt}:4: expected 6144 float32")):
+        _evaluate(config, tmp_path / "out", counting, None)
+    assert counting.calls == 0
+
+
 def test_reuse_refuses_incomplete_or_mixed_sets_and_keeps_the_provenance(scene, fake_predictor,
                                                                          tmp_path):
     weights = {"checkpoint": None, "random_weights": True, "seed": 3}
