@@ -205,15 +205,20 @@ def run_demo(out_dir: str | os.PathLike, checkpoint: str | os.PathLike | None = 
     """
     from ctmvs_jax import weights
     from ctmvs_jax.atomic import atomic_write_bytes, write_json
-    from ctmvs_jax.evaluation import run_evaluation
+    from ctmvs_jax.evaluation import SUMMARY_NAME, run_evaluation
     from ctmvs_jax.predictor import Predictor
+    from ctmvs_jax.scene_outputs import OutputsError, scan_is_used
 
     out_dir = Path(out_dir)
+    scan = f"scan{DEMO_SEED}"
+    if not overwrite and (scan_is_used(out_dir / scan) or (out_dir / SUMMARY_NAME).is_file()):
+        # before the scene is written into out_dir/data (eval's own refusal came after it)
+        raise OutputsError(f"{out_dir.resolve()} already holds an earlier run; pass --overwrite "
+                           f"to replace it, or choose another --out")
     data = make_demo_scene(out_dir / "data", height=height, width=width, renderer=renderer)
     config = demo_config(data, height, width, overrides, fusion)
     fusion_config = config.fusion
     checkpoint = Path(checkpoint) if checkpoint is not None else demo_checkpoint()
-    scan = f"scan{DEMO_SEED}"
 
     def evaluate(predictor, folder: Path, label: str, provenance: dict) -> dict:
         return run_evaluation(

@@ -53,6 +53,17 @@ def test_a_missing_checkpoint_says_how_to_rebuild_it(monkeypatch, tmp_path):
         demo.demo_checkpoint()
 
 
+def test_a_used_out_is_refused_before_the_demo_scene_is_written(tmp_path):
+    """``--demo`` into a folder of an earlier run: refused before anything is generated (the
+    scene was written into ``OUT/data`` first, and the refusal suggested ``--skip-inference``,
+    which the demo does not take)."""
+    (tmp_path / "eval_summary.json").write_text("{}")
+    with pytest.raises(ValueError, match=r"already holds an earlier run; pass --overwrite") as err:
+        demo.run_demo(tmp_path, progress=False)
+    assert "--skip-inference" not in str(err.value)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["eval_summary.json"]
+
+
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory):
     """The README's demo command (with a temporary --out), in a subprocess."""
