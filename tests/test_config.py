@@ -74,6 +74,11 @@ def test_unknown_keys_and_wrong_types_are_named(item, message):
     ("eval.num_views=1", "eval.num_views=1: expected None or at least 2"),
     ("data.height=500", "data.height=500: expected a positive multiple of 32"),
     ("fusion.method=fusibile", "fusion.method='fusibile'"),
+    ("fusion.pix_threshold=-1", "fusion.pix_threshold=-1.0: expected a positive number"),
+    ("fusion.rel_depth_threshold=0", "fusion.rel_depth_threshold=0.0: expected a positive"),
+    ("fusion.disp_threshold=nan", "fusion.disp_threshold=nan: expected a positive number"),
+    ("fusion.conf_threshold=nan", "fusion.conf_threshold=nan: expected a finite number"),
+    ("fusion.thres_view=-1", "fusion.thres_view=-1: expected >= 0"),
 ])
 def test_values_out_of_range_are_refused_in_one_line(item, message):
     _refused_in_one_line(item, ValueError, message)

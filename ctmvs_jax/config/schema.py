@@ -414,6 +414,16 @@ class FusionConfig:
         if any(int(i) < 1 for i in self.dynamic_levels):
             raise ConfigError(f"fusion.dynamic_levels={self.dynamic_levels}: expected positive "
                               f"levels")
+        # (a threshold <= 0 or NaN fused no point, silently)
+        for name in ("pix_threshold", "rel_depth_threshold", "dynamic_pix_step",
+                     "dynamic_rel_step", "disp_threshold"):
+            value = getattr(self, name)
+            _require(math.isfinite(value) and value > 0, f"fusion.{name}", value,
+                     "a positive number")
+        _require(math.isfinite(self.conf_threshold), "fusion.conf_threshold",
+                 self.conf_threshold, "a finite number")
+        for name in ("thres_view", "num_consistent"):
+            _require(getattr(self, name) >= 0, f"fusion.{name}", getattr(self, name), ">= 0")
 
 
 @dataclass(frozen=True)
