@@ -146,6 +146,7 @@ def infer_scene(predictor: Predictor, dataset, scan: str, out_dir: str | os.Path
         raise ValueError(f"infer_scene: the dataset has no reference views of scan {scan!r} "
                          f"(scans: {sorted({m.scan for m in dataset.metas})})")
     scan_dir = Path(out_dir) / scan
+    so.refuse_input_folder(scan_dir, Path(dataset.root) / scan)
     if so.scan_is_used(scan_dir) and not overwrite:
         raise so.OutputsError(f"{scan_dir.resolve()} already holds depth maps of an earlier run; "
                               f"pass --overwrite to replace them, or choose another --out")
@@ -273,29 +274,46 @@ def ply_name_for(scan: str, dataset_kind: str) -> str:
     return f"{scan}.ply"
 
 
-def _prepare_outputs(out_dir: Path, dataset, scan_names: Sequence[str], kind: str, *,
-                     run_inference: bool, overwrite: bool) -> dict[str, dict]:
+def _prepare_outputs(out_dir: Path, dataset, scan_names: Sequence[str], *,
+                     run_inference: bool, overwrite: bool) -> tuple[dict[str, dict], list[str]]:
     """Refuse a used folder (new inference without ``overwrite``) or an incomplete / mixed set
-    (reuse), before any work. Returns the manifests of reused scans."""
+    (reuse), before any work. Returns the manifests of reused scans and the scans with
+    outputs of an earlier run that this run replaces (:func:`_clear_replaced`)."""
+    for scan in scan_names:
+        so.refuse_input_folder(out_dir / scan, Path(dataset.root) / scan)
     if not run_inference:
         return {scan: so.verify_scan(out_dir / scan, scan_views(dataset, scan))
-                for scan in scan_names}
+                for scan in scan_names}, []
     used = [scan for scan in scan_names if so.scan_is_used(out_dir / scan)]
-    summary = out_dir / SUMMARY_NAME
-    if (used or summary.is_file()) and not overwrite:
+    if (used or (out_dir / SUMMARY_NAME).is_file()) and not overwrite:
         what = f"depth maps of {', '.join(used)}" if used else SUMMARY_NAME
         raise so.OutputsError(f"{out_dir.resolve()} already holds {what} from an earlier run; "
                               f"pass --overwrite to replace them, --skip-inference to reuse "
                               f"them, or choose another --out")
-    if overwrite:  # no stale claims while the new run is under way
-        summary.unlink(missing_ok=True)
-        scan_metrics.remove_metric_tables(out_dir, scan_metrics.METRIC_TABLES)
-        for scan in used:
-            ply_path = out_dir / ply_name_for(scan, kind)
-            for path in (ply_path, ply_path.with_suffix(".log"),
-                         scan_metrics.histograms_path(out_dir, scan)):
-                path.unlink(missing_ok=True)
-    return {}
+    return {}, used
+
+
+def _clear_replaced(out_dir: Path, used: Sequence[str], kind: str) -> None:
+    """With ``overwrite``, once the inputs are checked: the earlier run's summary, metric tables
+    and the clouds, logs and histograms of the ``used`` scans (no stale claims while the new run
+    is under way; a run refused by its input check leaves them as they were)."""
+    (out_dir / SUMMARY_NAME).unlink(missing_ok=True)
+    scan_metrics.remove_metric_tables(out_dir, scan_metrics.METRIC_TABLES)
+    for scan in used:
+        ply_path = out_dir / ply_name_for(scan, kind)
+        for path in (ply_path, ply_path.with_suffix(".log"),
+                     scan_metrics.histograms_path(out_dir, scan)):
+            path.unlink(missing_ok=True)
+
+
+def _check_gt_depths(dataset, scan_names: Sequence[str]) -> None:
+    """The header of every GT depth map the run reads (error previews, depth metrics) against
+    its file size, before anything compiles (a truncated one stopped the run after inference)."""
+    for scan in scan_names:
+        for view in scan_views(dataset, scan):
+            path = so.gt_depth_path(dataset.root, scan, view)
+            if path is not None:
+                mvs_io.pfm_shape(path, channels=1)
 
 
 def _common(values: list):
@@ -352,6 +370,10 @@ def run_evaluation(config: Config, out_dir: str | os.PathLike, *, variables: Map
     from ctmvs_jax import metrics
 
     config = evaluation_config(config)
+    if dtu_eval_root and not Path(dtu_eval_root).is_dir():  # else: no metrics, silently
+        raise FileNotFoundError(f"dtu_eval_root (--dtu-eval-root) not found: "
+                                f"{Path(dtu_eval_root).resolve()} (expected DTU's SampleSet "
+                                f"'MVS Data' folder: ObsMask/, Points/stl/)")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     dataset = build_eval_dataset(config.data, scans)
@@ -361,10 +383,14 @@ def run_evaluation(config: Config, out_dir: str | os.PathLike, *, variables: Map
     kind = config.data.dataset
     if run_fusion and fusion_config is None:
         raise ValueError("run_evaluation: fusion_config is required with run_fusion=True")
-    reused = _prepare_outputs(out_dir, dataset, scan_names, kind, run_inference=run_inference,
-                              overwrite=overwrite)
+    reused, replaced = _prepare_outputs(out_dir, dataset, scan_names,
+                                        run_inference=run_inference, overwrite=overwrite)
     if run_inference:  # every image, cam and pair file checked before anything compiles
         dataset.validate()
+    if run_inference or run_metrics:  # and the GT depth maps read
+        _check_gt_depths(dataset, scan_names)
+    if run_inference and overwrite:
+        _clear_replaced(out_dir, replaced, kind)
     digest = so.config_digest(config.model, config.data)
     if run_inference:
         provenance = {scan: {"weights": dict(weights or UNRECORDED_WEIGHTS),

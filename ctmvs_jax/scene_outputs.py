@@ -47,8 +47,8 @@ __all__ = [
     "write_cam_atomic", "write_image_atomic", "gt_depth_path", "read_gt_depth",
     "reference_camera", "write_view", "written_views", "SceneOutputs", "load_scene_outputs",
     "written_extrinsics", "camera_poses", "write_tnt_log",
-    "config_digest", "scan_is_used", "staging_dir", "commit_scan", "write_manifest",
-    "read_manifest", "verify_scan",
+    "config_digest", "scan_is_used", "refuse_input_folder", "staging_dir", "commit_scan",
+    "write_manifest", "read_manifest", "verify_scan",
 ]
 
 #: Folders under ``{root}/{scan}`` searched for GT depth maps ``{vid:08}.pfm``.
@@ -303,6 +303,17 @@ def scan_is_used(scan_dir: str | os.PathLike) -> bool:
     return (scan_dir / MANIFEST_NAME).is_file() or bool(written_views(scan_dir))
 
 
+def refuse_input_folder(scan_dir: str | os.PathLike, input_dir: str | os.PathLike) -> None:
+    """:class:`OutputsError` when writing ``scan_dir`` (swapped in whole,
+    :func:`commit_scan`) would replace the scan's input folder ``input_dir`` or one holding it:
+    ``--out`` equal to ``--data`` deleted the input images, cams and ``pair.txt``."""
+    scan_dir, input_dir = Path(scan_dir).resolve(), Path(input_dir).resolve()
+    if input_dir == scan_dir or scan_dir in input_dir.parents:
+        raise OutputsError(f"{scan_dir}: the outputs of this scan would replace its input "
+                           f"folder {input_dir} (images, cams, pair.txt); choose an --out "
+                           f"outside the data's scan folders")
+
+
 def staging_dir(out_dir: str | os.PathLike, scan: str) -> Path:
     """A fresh hidden ``OUT/.{scan}.partial`` to write a scan into (a leftover of a crashed run
     is removed first)."""
@@ -388,6 +399,10 @@ def verify_scan(scan_dir: str | os.PathLike, expected_views: Sequence[int]) -> d
     scan_dir = Path(scan_dir)
     hint = "run inference again into a new --out, or with --overwrite"
     manifest = read_manifest(scan_dir)
+    if manifest is None and not written_views(scan_dir):
+        raise OutputsError(f"{scan_dir.resolve()}: no depth maps to reuse (an earlier run's "
+                           f"depth_est/ and {MANIFEST_NAME}); run inference first, without "
+                           f"--skip-inference")
     if manifest is None:
         raise OutputsError(f"{scan_dir.resolve()}: no {MANIFEST_NAME}, so nothing says which run "
                            f"wrote these depth maps; {hint}")

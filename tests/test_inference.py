@@ -9,6 +9,7 @@ import dataclasses
 import hashlib
 import json
 import re
+import shutil
 import textwrap
 
 import cv2
@@ -263,6 +264,62 @@ def test_overwrite_replaces_a_scan_whole_even_when_the_new_run_crashes(scene, fa
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
 
 
+def test_a_dtu_eval_root_that_is_missing_or_holds_no_gt_is_said(scene, fake_predictor, tmp_path,
+                                                                 caplog):
+    """``dtu_eval_root`` (``--dtu-eval-root``) mistyped: an error naming it before any work (it
+    gave a run without cloud metrics, silently); a folder without this scan's GT: a warning
+    naming the files looked for."""
+    out = tmp_path / "out"
+    missing = tmp_path / "SampleSet"
+    with pytest.raises(FileNotFoundError, match=re.escape(f"not found: {missing.resolve()}")):
+        _evaluate(scene, out, fake_predictor, None, dtu_eval_root=missing)
+    assert not out.exists()
+    missing.mkdir()
+    with caplog.at_level("WARNING", logger="ctmvs_jax.scan_metrics"):
+        summary = run_evaluation(scene, out, variables=None, predictor=fake_predictor,
+                                 scans=["scan1"], fusion_config=scene.fusion, previews=False,
+                                 progress=False, dtu_eval_root=missing)
+    assert "metrics" not in summary["per_scan"]["scan1"]
+    assert (f"scan1: no cloud metrics: no GT for scan 1 under {missing.resolve()} (expected "
+            f"ObsMask/ObsMask1_10.mat or Points/stl/stl001_total.ply)") in caplog.text
+
+
+def test_outputs_that_would_replace_the_input_scan_folder_are_refused(scene, fake_predictor,
+                                                                      tmp_path):
+    """``--out`` equal to ``--data`` made ``OUT/scan1`` the input folder: the swap-in of the
+    outputs deleted its images, cams and pair.txt. Refused before any work, the input kept."""
+    root = tmp_path / "data"
+    shutil.copytree(scene.data.root, root)
+    config = dataclasses.replace(scene, data=dataclasses.replace(scene.data, root=str(root)))
+    before = sorted(p.relative_to(root) for p in root.rglob("*"))
+    for out in (root, tmp_path / "data" / "."):
+        with pytest.raises(so.OutputsError, match=re.escape(
+                f"would replace its input folder {(root / 'scan1').resolve()}")):
+            _evaluate(config, out, fake_predictor, None)
+    with pytest.raises(so.OutputsError, match="would replace its input folder"):
+        infer_scene(fake_predictor, build_eval_dataset(config.data, ["scan1"]), "scan1", root,
+                    progress=False)
+    with pytest.raises(so.OutputsError, match="would replace its input folder"):
+        _evaluate(config, root, None, None, run_inference=False)
+    assert sorted(p.relative_to(root) for p in root.rglob("*")) == before
+    so.refuse_input_folder(root / "scan1" / "out" / "scan1", root / "scan1")  # inside: fine
+
+
+def test_a_truncated_gt_depth_map_is_refused_before_any_inference(scene, fake_predictor,
+                                                                   tmp_path):
+    """GT depth maps (``depth_gt/``, read for the error previews and depth metrics) are checked
+    with the other inputs: a truncated one stopped the run only after inference."""
+    root = tmp_path / "data"
+    shutil.copytree(scene.data.root, root)
+    config = dataclasses.replace(scene, data=dataclasses.replace(scene.data, root=str(root)))
+    gt = root / "scan1" / "depth_gt" / "00000002.pfm"
+    gt.write_bytes(gt.read_bytes()[:-100])
+    counting = _CrashAfter(fake_predictor, 10 ** 6)
+    with pytest.raises(mvs_io.MVSFormatError, match=re.escape(f"{gt}:4: expected 6144 float32")):
+        _evaluate(config, tmp_path / "out", counting, None)
+    assert counting.calls == 0
+
+
 def test_reuse_refuses_incomplete_or_mixed_sets_and_keeps_the_provenance(scene, fake_predictor,
                                                                          tmp_path):
     weights = {"checkpoint": None, "random_weights": True, "seed": 3}
@@ -286,6 +343,10 @@ def test_reuse_refuses_incomplete_or_mixed_sets_and_keeps_the_provenance(scene, 
     (scan_dir / so.MANIFEST_NAME).unlink()
     with pytest.raises(so.OutputsError, match="no manifest.json"):
         so.verify_scan(scan_dir, [0, 1])
+    # nothing there at all (--skip-inference into a new --out): said as such
+    with pytest.raises(so.OutputsError, match=r"scan9: no depth maps to reuse .*run inference "
+                                              r"first, without --skip-inference"):
+        so.verify_scan(tmp_path / "scan9", [0, 1])
     assert scan_views(build_eval_dataset(scene.data, ["scan1"]), "scan1") == list(range(VIEWS))
 
 
@@ -365,6 +426,21 @@ def test_a_run_without_cloud_metrics_leaves_no_earlier_metric_tables(tnt_run):
     (gt_dir / "Family.ply").unlink()  # no GT cloud: fusion runs, no cloud metrics
     evaluate(run_inference=False)
     assert not (out / "metrics.json").exists()
+
+
+def test_overwrite_refused_by_the_input_check_keeps_the_earlier_results(tnt_run):
+    """``overwrite`` with an input that fails the check before compiling (here a truncated
+    image): nothing new is written, so the earlier cloud, camera log, metric tables and summary
+    stay (they were deleted before the check, leaving the scan folder without its cloud)."""
+    evaluate, gt_dir, out = tnt_run
+    evaluate()
+    kept = ["Family.ply", "Family.log", "metrics.json", "metrics.md", "eval_summary.json"]
+    before = {name: (out / name).read_bytes() for name in kept}
+    image = gt_dir / "images" / "00000002.jpg"
+    image.write_bytes(image.read_bytes()[:200])
+    with pytest.raises(mvs_io.MVSFormatError, match=re.escape(f"{image}: expected a complete")):
+        evaluate(overwrite=True)
+    assert {name: (out / name).read_bytes() for name in kept} == before
 
 
 def test_a_tnt_run_writes_the_camera_log_beside_the_cloud(tnt_run):
