@@ -382,11 +382,49 @@ def _deform_rows_bwd(residuals, out_grad):
 _deform_rows.defvjp(_deform_rows_fwd, _deform_rows_bwd)
 
 
+@jax.custom_vjp
+def gathered_sum(table, rows, weights):
+    """``sum_t table[rows[t]] * weights[t][..., None]``: the deformable sum over its (tap,
+    corner) terms ``t`` as plain gathers (XLA:GPU fuses them into the sum).
+
+    Args: ``table`` ``[R, C]``; ``rows`` int32 ``[T, B, H, W]`` (in range); ``weights``
+    float32 ``[T, B, H, W]``. Returns float32 ``[B, H, W, C]``.
+
+    The VJP accumulates the table's gradient by scatter-adds chained into one float32 buffer
+    (XLA updates it in place). Autodiff gave every gather's transpose a zero table of its own,
+    and XLA:GPU created ~10 of them in one fusion, live at once: the N=5 512x640 train step
+    compiled for an H100 (``benchmarks/gpu_aot.py``) had ten ``f32[14745600, 32]`` buffers of
+    1.9 GB, 26.0 GB of temporaries in all. The weights' gradient is each gathered row's dot
+    product with the output gradient.
+    """
+    out = 0.0
+    for term in range(rows.shape[0]):
+        out = out + gather_rows(table, rows[term]).astype(_F32) * weights[term][..., None]
+    return out
+
+
+def _gathered_sum_fwd(table, rows, weights):
+    return gathered_sum(table, rows, weights), (table, rows, weights)
+
+
+def _gathered_sum_bwd(residuals, out_grad):
+    table, rows, weights = residuals
+    table_grad = jnp.zeros(table.shape, _F32)
+    weights_grad = []
+    for term in range(rows.shape[0]):
+        table_grad = scatter_add_rows(table_grad, rows[term], out_grad * weights[term][..., None])
+        weights_grad.append(dot_last_axis(gather_rows(table, rows[term]).astype(_F32), out_grad))
+    rows_grad = np.zeros(rows.shape, jax.dtypes.float0)  # integer indices: no gradient
+    return table_grad.astype(table.dtype), rows_grad, jnp.stack(weights_grad)
+
+
+gathered_sum.defvjp(_gathered_sum_fwd, _gathered_sum_bwd)
+
+
 def _deform_gathers(inputs, kernel, sample_y, sample_x, mask):
     """The plain-XLA deformable sum: the table ``P[pixel * 9 + k] = inputs[pixel] @ kernel[k]``
-    (one matmul), then the 36 (tap, corner) gathers times their weights summed in one
-    expression, differentiated by autodiff (scatter-adds into the table gradient). XLA:GPU/TPU
-    fuse the gathers into the sum.
+    (one matmul), then the 36 (tap, corner) gathers times their weights summed
+    (:func:`gathered_sum`); the coordinates' and the mask's gradients by autodiff.
 
     Args:
       inputs: ``[B, H, W, C_in]``; kernel ``[3, 3, C_in, C_out]``; sample_y, sample_x, mask:
@@ -398,12 +436,12 @@ def _deform_gathers(inputs, kernel, sample_y, sample_x, mask):
     taps_kernel = kernel.reshape(NUM_TAPS, in_channels, out_channels).transpose(1, 0, 2)
     table = jnp.dot(inputs.reshape(-1, in_channels),
                     taps_kernel.reshape(in_channels, NUM_TAPS * out_channels)).reshape(-1, out_channels)
-    out = 0.0
+    rows, weights = [], []
     for tap in range(NUM_TAPS):
-        for rows, inside, weight in tap_corners(sample_y[tap], sample_x[tap], tap):
-            corner_weight = where_inside(inside, weight * mask[tap])
-            out = out + gather_rows(table, rows).astype(_F32) * corner_weight[..., None]
-    return out
+        for corner_rows, inside, weight in tap_corners(sample_y[tap], sample_x[tap], tap):
+            rows.append(corner_rows)
+            weights.append(where_inside(inside, weight * mask[tap]))
+    return gathered_sum(table, jnp.stack(rows), jnp.stack(weights))
 
 
 def tap_major(per_tap: jax.Array) -> jax.Array:

@@ -15,7 +15,9 @@ XLA's own kernels (cuDNN, the TPU convolution emitter) are built for. Families:
   convolutions (``conv_transpose_subpixel``); ``xla`` = one lhs-dilated convolution
   (``lax.conv_transpose``'s form).
 - ``dcn``: ``cpu_tuned`` = the row-gather deformable convolution with its hand-written VJP;
-  ``xla`` = 36 plain gathers of the projected table, autodiff (scatter-adds).
+  ``xla`` = 36 plain gathers of the projected table, summed; the table's gradient by
+  scatter-adds chained into one buffer (``deform_conv.gathered_sum``: autodiff's one zero
+  table per gather cost 17 GB more in the 512x640 train step compiled for an H100).
 - ``warp``: ``cpu_tuned`` = in inference, each source view's warped squared difference one
   depth plane at a time (``lax.map``), so the four bilinear corner gathers of a whole volume
   (4x its size, the forward's peak at 512x640) never coexist; training and ``xla`` = the whole

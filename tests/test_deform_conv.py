@@ -11,7 +11,10 @@ from ctmvs_jax.deform_conv import (
     DeformConv2d,
     deform_conv2d,
     deform_conv2d_reference,
+    gather_rows,
+    gathered_sum,
 )
+from ctmvs_jax.op_forms import PLAIN_XLA
 
 BATCH, HEIGHT, WIDTH, IN_CHANNELS, OUT_CHANNELS = 2, 6, 7, 3, 4
 
@@ -96,6 +99,52 @@ def test_gradients_match_reference():
         assert got.shape == want.shape, name
         assert float(jnp.max(jnp.abs(want))) > 0, name
         assert_close(got, want, rtol=1e-5)
+
+
+def test_plain_form_gradients_match_reference():
+    """The ``xla`` DCN form (plain gathers, :func:`gathered_sum`'s VJP) against the reference."""
+    args = random_problem(seed=5)
+    cotangent = jnp.asarray(np.random.default_rng(6).standard_normal((BATCH, HEIGHT, WIDTH, OUT_CHANNELS)),
+                            jnp.float32)
+    plain = lambda *a: deform_conv2d(*a, forms=PLAIN_XLA)  # noqa: E731
+    assert_close(jax.jit(plain)(*args), reference(*args))
+    grads = [jax.jit(jax.grad(lambda *a: jnp.sum(fn(*a) * cotangent), argnums=(0, 1, 2, 3, 4)))(*args)
+             for fn in (plain, deform_conv2d_reference)]
+    for name, got, want in zip(("inputs", "offsets", "mask", "kernel", "bias"), *grads):
+        assert float(jnp.max(jnp.abs(want))) > 0, name
+        assert_close(got, want, rtol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_gathered_sum_vjp_is_autodiffs(dtype):
+    """The chained scatter-add VJP equals autodiff of the plain sum, rows hit by several terms
+    (and several pixels) included; a bfloat16 table gets its gradient in bfloat16, summed in
+    float32."""
+    rng = np.random.default_rng(8)
+    table = jnp.asarray(rng.standard_normal((10, 5)), dtype)
+    rows = jnp.asarray(rng.integers(0, 4, size=(6, 2, 3, 2)), jnp.int32)  # 4 of 10 rows, repeated
+    weights = jnp.asarray(rng.uniform(-1, 1, size=(6, 2, 3, 2)), jnp.float32)
+    out_grad = jnp.asarray(rng.standard_normal((2, 3, 2, 5)), jnp.float32)
+
+    def plain(table, weights):
+        return sum(gather_rows(table, rows[t]).astype(jnp.float32) * weights[t][..., None]
+                   for t in range(rows.shape[0]))
+
+    def vjp_of(fn):
+        out, pullback = jax.vjp(fn, table.astype(jnp.float32), weights)
+        return out, pullback(out_grad)
+
+    out, pullback = jax.vjp(lambda t, w: gathered_sum(t, rows, w), table, weights)
+    table_grad, weights_grad = pullback(out_grad)
+    want_out, (want_table_grad, want_weights_grad) = vjp_of(plain)
+    assert table_grad.dtype == dtype
+    tolerance = 1e-6 if dtype == jnp.float32 else 1e-2
+    np.testing.assert_allclose(np.asarray(out), np.asarray(want_out), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(table_grad, np.float32), np.asarray(want_table_grad),
+                               rtol=tolerance, atol=tolerance)
+    assert float(jnp.abs(want_table_grad[4:]).max()) == 0  # rows never gathered get nothing
+    np.testing.assert_allclose(np.asarray(weights_grad), np.asarray(want_weights_grad),
+                               rtol=tolerance, atol=tolerance)
 
 
 def single_channel_problem(offset_yx, output_pixel):
