@@ -22,7 +22,8 @@ One JSON object on stdout (progress lines on stderr)::
   depend on them). ``benchmarks/gpu_aot.py`` compiles the same programs for a GPU that is not
   there (XLA:GPU's memory and kernels, no timing).
 
-Runs are ordered by priority (the plain-XLA forms first: ``auto`` picks them on accelerators)
+Runs are ordered by priority (:func:`ops_specs`: on a GPU ``auto``'s forms first, the plain
+XLA ops with the row-gather DCN, then the plain-XLA forms throughout, then the CPU-tuned ones)
 and stop when ``--budget-s`` (default 450 s, to stay under 8 minutes on one H100) is spent; the
 rest are listed under ``skipped``. ``--quick``: tiny sizes, for a CPU smoke run. Usage::
 
@@ -238,11 +239,12 @@ def spawn_child(spec: dict, timeout: float, script: str = __file__) -> dict:
     return json.loads(lines[-1])
 
 
-def plan(sizes: dict, repeats: int) -> list[dict]:
-    """The runs in priority order."""
+def plan(sizes: dict, repeats: int, ops_specs=("xla", "cpu_tuned")) -> list[dict]:
+    """The runs in priority order: every program for each of ``ops_specs``
+    (``CTMVSNetConfig.ops``) in turn."""
     views, height, width = sizes["train"]
     runs = []
-    for ops in ("xla", "cpu_tuned"):
+    for ops in ops_specs:
         runs.append({"name": "forward-dtu", "kind": "forward", "ops": ops, "batch": 1,
                      "dtype": "float32", "repeats": repeats, "sizes": sizes["forward-dtu"]})
         for batch, dtype in ((1, "float32"), (1, "bfloat16"), (2, "float32"), (2, "bfloat16")):
@@ -252,6 +254,15 @@ def plan(sizes: dict, repeats: int) -> list[dict]:
         runs.append({"name": "forward-tnt", "kind": "forward", "ops": ops, "batch": 1,
                      "dtype": "float32", "repeats": repeats, "sizes": sizes["forward-tnt"]})
     return runs
+
+
+def ops_specs(auto) -> list[str]:
+    """The op forms to time: ``auto``'s mix of families first where it is neither form
+    throughout (on GPUs: ``op_forms.AUTO_EXCEPTIONS``), then the plain XLA forms (what
+    ``auto`` picks on accelerators for the rest), then the CPU-tuned ones."""
+    from ctmvs_jax.op_forms import CPU_TUNED, PLAIN_XLA
+
+    return ([] if auto in (CPU_TUNED, PLAIN_XLA) else [auto.spec()]) + ["xla", "cpu_tuned"]
 
 
 def main(argv=None) -> int:
@@ -279,7 +290,7 @@ def main(argv=None) -> int:
     result["equality"] = spawn_child({"kind": "equality", **sizes["equality"]}, max(left(), 1))
     print(json.dumps({"equality": result["equality"]}), file=sys.stderr, flush=True)
     result["runs"], result["skipped"] = [], []
-    for run in plan(sizes, args.repeats):
+    for run in plan(sizes, args.repeats, ops_specs(resolve_ops("auto"))):
         first_size = run["sizes"][0]
         for views, height, width in run["sizes"]:
             if left() < 20:

@@ -45,6 +45,7 @@ import time
 from collections import Counter
 
 import device_check  # benchmarks/ is on sys.path when run as a script
+from ctmvs_jax.op_forms import resolve_ops
 
 # GpuTargetConfig (XLA's xla/stream_executor/device_description.proto, text format) of the two
 # cards the device tool lends, from NVIDIA's published figures for the SXM parts: 132 SMs of
@@ -90,6 +91,9 @@ TARGETS = {
     "h200": _SM90.format(bandwidth=4800000000000, memory=150754820096, name="NVIDIA H200"),
 }
 CHILD_ENV = {"JAX_PLATFORMS": "cpu", "JAX_SKIP_CUDA_CONSTRAINTS_CHECK": "1"}
+# The children run on the CPU backend, where "auto" would resolve to the CPU-tuned forms: what
+# "auto" picks on a GPU is passed as its explicit spec ("xla,dcn=cpu_tuned").
+GPU_OPS = device_check.ops_specs(resolve_ops("auto", backend="gpu"))
 
 
 def target_field(config: str, field: str) -> str:
@@ -154,7 +158,8 @@ def main(argv=None) -> int:
                         help="a GpuTargetConfig text file (instead of --target)")
     parser.add_argument("--only", nargs="+", default=None,
                         help="program names (forward-dtu, train-b1-float32, ...)")
-    parser.add_argument("--ops", nargs="+", default=["xla", "cpu_tuned"])
+    parser.add_argument("--ops", nargs="+", default=GPU_OPS,
+                        help="CTMVSNetConfig.ops specs (default: auto's on a GPU, xla, cpu_tuned)")
     parser.add_argument("--quick", action="store_true", help="device_check's --quick sizes")
     parser.add_argument("--timeout-s", type=float, default=1800.0, help="per program")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -176,8 +181,8 @@ def main(argv=None) -> int:
               "device_memory_gb": round(int(target_field(config, "device_memory_size")) / 1e9, 2),
               "jax": jax.__version__, "runs": []}
     sizes = device_check.QUICK if args.quick else device_check.FULL
-    for run in device_check.plan(sizes, repeats=0):
-        if run["ops"] not in args.ops or (args.only and run["name"] not in args.only):
+    for run in device_check.plan(sizes, repeats=0, ops_specs=args.ops):
+        if args.only and run["name"] not in args.only:
             continue
         for views, height, width in run["sizes"]:  # the largest that fits, as device_check
             spec = {k: v for k, v in run.items() if k not in ("sizes", "repeats")}

@@ -25,7 +25,13 @@ XLA's own kernels (cuDNN, the TPU convolution emitter) are built for. Families:
 
 A spec string (``CTMVSNetConfig.ops``) is ``"auto"``, ``"cpu_tuned"`` or ``"xla"``, optionally
 followed by per-family overrides: ``"xla,dcn=cpu_tuned"``. ``auto`` picks by
-``jax.default_backend()``: ``cpu`` -> ``cpu_tuned``, anything else -> ``xla``.
+``jax.default_backend()`` (:data:`AUTO_EXCEPTIONS`): ``cpu`` -> ``cpu_tuned`` (measured faster
+on XLA:CPU, family by family), anything else -> ``xla``, except ``dcn=cpu_tuned`` on GPUs.
+The exception is XLA:GPU's buffer assignment for an H100 (``benchmarks/gpu_aot.py``, compiled
+without a device, 2026-12-25): the N=5 512x640 train step needs 9.32 GB with every family
+plain and 5.52 GB with the row-gather DCN (the plain one holds a 9-tap table and its gradient,
+1.9 GB each, for every full-resolution layer), the DTU-size forward 2.47 GB either way. Its
+speed on a GPU is not measured yet (``benchmarks/device_check.py`` times ``auto`` first).
 """
 
 from __future__ import annotations
@@ -59,18 +65,34 @@ class OpForms:
         """Whether ``family`` takes its CPU-tuned form."""
         return getattr(self, family) == "cpu_tuned"
 
+    def spec(self) -> str:
+        """The shortest spec string that :func:`resolve_ops` reads back as these forms: the
+        forms of most families, then the others as overrides (``"xla,dcn=cpu_tuned"``)."""
+        forms = [getattr(self, family) for family in FAMILIES]
+        base = max(FORMS, key=forms.count)
+        return ",".join([base] + [f"{family}={form}" for family, form in zip(FAMILIES, forms)
+                                  if form != base])
+
 
 CPU_TUNED = OpForms()
 PLAIN_XLA = OpForms(*(("xla",) * len(FAMILIES)))
 
 
-def auto_form(backend: str | None = None) -> str:
-    """``"cpu_tuned"`` on the CPU backend, ``"xla"`` elsewhere (``backend`` defaults to
-    ``jax.default_backend()``)."""
+#: ``auto``'s choices that differ from its rule (``cpu_tuned`` on CPU, ``xla`` elsewhere), per
+#: backend (``jax.default_backend()``) and family; the evidence is in the module docstring.
+AUTO_EXCEPTIONS = {"gpu": {"dcn": "cpu_tuned"}}
+
+
+def auto_form(backend: str | None = None, family: str | None = None) -> str:
+    """``auto``'s form of ``family`` on ``backend`` (default ``jax.default_backend()``):
+    ``"cpu_tuned"`` on the CPU backend, ``"xla"`` elsewhere, but :data:`AUTO_EXCEPTIONS`."""
     if backend is None:
         import jax  # here, so that the config module can validate specs without importing jax
 
         backend = jax.default_backend()
+    exceptions = AUTO_EXCEPTIONS.get(backend, {})
+    if family in exceptions:
+        return exceptions[family]
     return "cpu_tuned" if backend == "cpu" else "xla"
 
 
@@ -89,12 +111,12 @@ def resolve_ops(spec: str | OpForms | None, backend: str | None = None) -> OpFor
         raise ValueError(f"CTMVSNetConfig.ops={text!r}: expected 'auto', 'cpu_tuned' or 'xla', "
                          f"optionally followed by ',family=form' overrides (families: "
                          f"{', '.join(FAMILIES)})")
-    default = auto_form(backend) if base == "auto" else base
-    forms = {family: default for family in FAMILIES}
+    forms = {family: auto_form(backend, family) if base == "auto" else base
+             for family in FAMILIES}
     for item in overrides:
         family, _, form = (s.strip() for s in item.partition("="))
         if family not in FAMILIES or form not in accepted:
             raise ValueError(f"CTMVSNetConfig.ops={text!r}: override {item!r} must be family=form "
                              f"with family in {FAMILIES} and form in {accepted}")
-        forms[family] = auto_form(backend) if form == "auto" else form
+        forms[family] = auto_form(backend, family) if form == "auto" else form
     return dataclasses.replace(CPU_TUNED, **forms)

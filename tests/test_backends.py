@@ -22,11 +22,17 @@ TUNED_UNSCHEDULED = dataclasses.replace(CPU_TUNED, schedule="xla")
 
 def test_resolve_ops_spec():
     assert resolve_ops("auto", backend="cpu") == CPU_TUNED
-    assert resolve_ops("auto", backend="gpu") == PLAIN_XLA
+    # On GPUs the row-gather DCN (XLA:GPU's memory for the 512x640 train step: op_forms' docstring)
+    assert resolve_ops("auto", backend="gpu") == dataclasses.replace(PLAIN_XLA, dcn="cpu_tuned")
+    assert resolve_ops("auto,dcn=xla", backend="gpu") == PLAIN_XLA
+    assert resolve_ops("xla,dcn=auto", backend="gpu").dcn == "cpu_tuned"
     assert resolve_ops(None, backend="tpu") == PLAIN_XLA
     assert resolve_ops("xla,dcn=cpu_tuned") == dataclasses.replace(PLAIN_XLA, dcn="cpu_tuned")
     assert resolve_ops("cpu_tuned, conv3d=auto", backend="gpu").conv3d == "xla"
-    assert resolve_ops("auto") == (CPU_TUNED if jax.default_backend() == "cpu" else PLAIN_XLA)
+    assert resolve_ops("auto") == resolve_ops("auto", backend=jax.default_backend())
+    for forms in (CPU_TUNED, PLAIN_XLA, resolve_ops("auto", backend="gpu"), TUNED_UNSCHEDULED):
+        assert resolve_ops(forms.spec()) == forms
+    assert resolve_ops("auto", backend="gpu").spec() == "xla,dcn=cpu_tuned"
     for bad in ("fast", "xla,conv=xla", "xla,dcn=slow"):
         with pytest.raises(ValueError, match="CTMVSNetConfig.ops"):
             resolve_ops(bad)

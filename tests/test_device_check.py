@@ -137,3 +137,16 @@ def test_child_run_times_a_forward_and_reports_its_memory():
     # Arguments (the default model's variables are 59 MB of float32) + outputs + temporaries.
     assert 0.059 < result["xla_memory_gb"] < 2.0
     assert result["peak_bytes_in_use_gb"] is None  # the CPU client keeps no memory statistics
+
+
+def test_auto_forms_are_timed_first_where_they_are_a_mix():
+    """On a GPU ``auto`` mixes the forms (the row-gather DCN): its programs come first; on the
+    CPU it is the CPU-tuned forms throughout, timed once."""
+    from ctmvs_jax.op_forms import resolve_ops
+
+    assert device_check.ops_specs(resolve_ops("auto", backend="cpu")) == ["xla", "cpu_tuned"]
+    gpu = device_check.ops_specs(resolve_ops("auto", backend="gpu"))
+    assert gpu == ["xla,dcn=cpu_tuned", "xla", "cpu_tuned"]
+    runs = device_check.plan(device_check.QUICK, repeats=1, ops_specs=gpu)
+    assert len(runs) == 3 * 6 and {r["ops"] for r in runs[:6]} == {"xla,dcn=cpu_tuned"}
+    assert device_check._config(runs[0]["ops"]).ops == "xla,dcn=cpu_tuned"

@@ -58,7 +58,7 @@ class CTMVSNetConfig:
         difference in the backward pass, so training memory does not grow with the number of
         views (the fold's carry is the only per-stage volume kept).
       ops: implementation per op family (:mod:`ctmvs_jax.op_forms`): "auto" (CPU-tuned forms on
-        CPU, plain XLA ops elsewhere), "cpu_tuned" or "xla", with per-family overrides, e.g.
+        CPU, plain XLA ops elsewhere but the row-gather DCN on GPUs), "cpu_tuned" or "xla", with per-family overrides, e.g.
         "xla,dcn=cpu_tuned". Same values and gradients either way, up to summation order.
       keep_float32: parts computed in float32 when ``dtype`` is lower precision (any of
         ``FLOAT32_PARTS``; the softmax and the geometry are always float32). Default none: no
