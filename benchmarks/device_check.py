@@ -239,12 +239,12 @@ def spawn_child(spec: dict, timeout: float, script: str = __file__) -> dict:
     return json.loads(lines[-1])
 
 
-def plan(sizes: dict, repeats: int, ops_specs=("xla", "cpu_tuned")) -> list[dict]:
-    """The runs in priority order: every program for each of ``ops_specs``
+def plan(sizes: dict, repeats: int, forms=("xla", "cpu_tuned")) -> list[dict]:
+    """The runs in priority order: every program for each of ``forms``
     (``CTMVSNetConfig.ops``) in turn."""
     views, height, width = sizes["train"]
     runs = []
-    for ops in ops_specs:
+    for ops in forms:
         runs.append({"name": "forward-dtu", "kind": "forward", "ops": ops, "batch": 1,
                      "dtype": "float32", "repeats": repeats, "sizes": sizes["forward-dtu"]})
         for batch, dtype in ((1, "float32"), (1, "bfloat16"), (2, "float32"), (2, "bfloat16")):

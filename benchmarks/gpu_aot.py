@@ -181,7 +181,7 @@ def main(argv=None) -> int:
               "device_memory_gb": round(int(target_field(config, "device_memory_size")) / 1e9, 2),
               "jax": jax.__version__, "runs": []}
     sizes = device_check.QUICK if args.quick else device_check.FULL
-    for run in device_check.plan(sizes, repeats=0, ops_specs=args.ops):
+    for run in device_check.plan(sizes, repeats=0, forms=args.ops):
         if args.only and run["name"] not in args.only:
             continue
         for views, height, width in run["sizes"]:  # the largest that fits, as device_check

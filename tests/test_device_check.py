@@ -147,6 +147,6 @@ def test_auto_forms_are_timed_first_where_they_are_a_mix():
     assert device_check.ops_specs(resolve_ops("auto", backend="cpu")) == ["xla", "cpu_tuned"]
     gpu = device_check.ops_specs(resolve_ops("auto", backend="gpu"))
     assert gpu == ["xla,dcn=cpu_tuned", "xla", "cpu_tuned"]
-    runs = device_check.plan(device_check.QUICK, repeats=1, ops_specs=gpu)
+    runs = device_check.plan(device_check.QUICK, repeats=1, forms=gpu)
     assert len(runs) == 3 * 6 and {r["ops"] for r in runs[:6]} == {"xla,dcn=cpu_tuned"}
     assert device_check._config(runs[0]["ops"]).ops == "xla,dcn=cpu_tuned"
