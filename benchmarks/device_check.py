@@ -256,6 +256,18 @@ def plan(sizes: dict, repeats: int, forms=("xla", "cpu_tuned")) -> list[dict]:
     return runs
 
 
+def sized_specs(run: dict):
+    """The child specs of one :func:`plan` entry, one per size, largest first (a caller stops
+    at the first that fits); the smaller ones say ``fallback_from`` the first size."""
+    first = list(run["sizes"][0])
+    for views, height, width in run["sizes"]:
+        spec = {k: v for k, v in run.items() if k != "sizes"}
+        spec.update(views=views, height=height, width=width)
+        if [views, height, width] != first:
+            spec["fallback_from"] = first
+        yield spec
+
+
 def ops_specs(auto) -> list[str]:
     """The op forms to time: ``auto``'s mix of families first where it is neither form
     throughout (on GPUs: ``op_forms.AUTO_EXCEPTIONS``), then the plain XLA forms (what
@@ -291,18 +303,13 @@ def main(argv=None) -> int:
     print(json.dumps({"equality": result["equality"]}), file=sys.stderr, flush=True)
     result["runs"], result["skipped"] = [], []
     for run in plan(sizes, args.repeats, ops_specs(resolve_ops("auto"))):
-        first_size = run["sizes"][0]
-        for views, height, width in run["sizes"]:
+        for spec in sized_specs(run):
             if left() < 20:
-                result["skipped"].append(f"{run['name']} {run['ops']} {views}x{height}x{width}: "
-                                         f"budget spent")
+                result["skipped"].append(f"{run['name']} {run['ops']} {spec['views']}x"
+                                         f"{spec['height']}x{spec['width']}: budget spent")
                 break
-            spec = {k: v for k, v in run.items() if k != "sizes"}
-            spec.update(views=views, height=height, width=width)
             measured = spawn_child(spec, min(left(), 240))
             entry = {**spec, **measured}
-            if (views, height, width) != tuple(first_size):
-                entry["fallback_from"] = list(first_size)
             result["runs"].append(entry)
             print(json.dumps(entry), file=sys.stderr, flush=True)
             if measured.get("error") != "out of memory":

@@ -184,14 +184,11 @@ def main(argv=None) -> int:
     for run in device_check.plan(sizes, repeats=0, forms=args.ops):
         if args.only and run["name"] not in args.only:
             continue
-        for views, height, width in run["sizes"]:  # the largest that fits, as device_check
-            spec = {k: v for k, v in run.items() if k not in ("sizes", "repeats")}
-            spec.update(views=views, height=height, width=width)
+        for spec in device_check.sized_specs(run):  # the largest that fits, as device_check
+            del spec["repeats"]  # nothing runs
             measured = device_check.spawn_child({**spec, "target_config": config},
                                                 args.timeout_s, script=os.path.abspath(__file__))
             entry = {**spec, **measured}
-            if (views, height, width) != tuple(run["sizes"][0]):
-                entry["fallback_from"] = list(run["sizes"][0])
             result["runs"].append(entry)
             print(json.dumps(entry), file=sys.stderr, flush=True)
             if measured.get("fits", True):
