@@ -397,10 +397,9 @@ def gathered_sum(table, rows, weights):
     1.9 GB, 26.0 GB of temporaries in all. The weights' gradient is each gathered row's dot
     product with the output gradient.
     """
-    out = 0.0
-    for term in range(rows.shape[0]):
-        out = out + gather_rows(table, rows[term]).astype(_F32) * weights[term][..., None]
-    return out
+    return functools.reduce(lax.add, (
+        times_weight(gather_rows(table, rows[term]).astype(_F32), weights[term])
+        for term in range(rows.shape[0])))
 
 
 def _gathered_sum_fwd(table, rows, weights):
@@ -412,7 +411,7 @@ def _gathered_sum_bwd(residuals, out_grad):
     table_grad = jnp.zeros(table.shape, _F32)
     weights_grad = []
     for term in range(rows.shape[0]):
-        table_grad = scatter_add_rows(table_grad, rows[term], out_grad * weights[term][..., None])
+        table_grad = scatter_add_rows(table_grad, rows[term], times_weight(out_grad, weights[term]))
         weights_grad.append(dot_last_axis(gather_rows(table, rows[term]).astype(_F32), out_grad))
     rows_grad = np.zeros(rows.shape, jax.dtypes.float0)  # integer indices: no gradient
     return table_grad.astype(table.dtype), rows_grad, jnp.stack(weights_grad)
